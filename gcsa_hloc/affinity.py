@@ -105,6 +105,20 @@ def apply_radio_dropout(radio: Tensor, p: float, generator: torch.Generator | No
     return torch.where(drop & (radio < DELTA_MAX), DELTA_MAX, radio)
 
 
+def drop_query_radio(radio: Tensor, p: float, generator: torch.Generator | None = None) -> Tensor:
+    """Training augmentation: the whole radio descriptor of each query (column 0 of (B, 1+N, V))
+    reset to unseen with probability p, so that a model also learns to rank queries that have
+    no measurement at all (per-entry dropout almost never empties a descriptor)."""
+    from .side_info import DELTA_MAX
+
+    if p <= 0:
+        return radio
+    drop = torch.rand(radio.shape[0], generator=generator, device=radio.device) < p
+    out = radio.clone()
+    out[drop, 0] = DELTA_MAX
+    return out
+
+
 def batch_affinities(
     names: Sequence[str],
     side,
@@ -112,10 +126,12 @@ def batch_affinities(
     radio_dropout: float = 0.0,
     conf: dict | None = None,
     generator: torch.Generator | None = None,
+    query_radio_dropout: float = 0.0,
 ) -> list[Tensor]:
     """Affinities `names` of a batch: index (B, 1+N) rows of `side` (column 0 the query).
 
     Database-only affinities are (B, N, N), with-query ones (B, 1+N, 1+N), in `names` order.
+    The dropouts are training augmentations (per radio entry, and per query descriptor).
     """
     from .side_info import DELTA_MAX
 
@@ -125,6 +141,7 @@ def batch_affinities(
     radio = has_radio = None
     if any(n.startswith("radio") for n in names):
         radio = apply_radio_dropout(side.radio[index], radio_dropout, generator)
+        radio = drop_query_radio(radio, query_radio_dropout, generator)
         has_radio = (radio < DELTA_MAX).any(-1) if radio.shape[-1] else side.has_radio[index]
     out = []
     for name in names:

@@ -340,8 +340,6 @@ def main(
         ckpt = read_checkpoint(path)
         name = ckpt.get("reranker", "gcsa")
         conf = {"device": str(device), **(confs or {}).get(name, {})}
-        if ckpt.get("affinity_conf"):
-            conf.setdefault("affinity_conf", ckpt["affinity_conf"])
         models[label] = get_reranker(name, conf, checkpoint=path)
     for model in models.values():
         model.check(int(table.desc.shape[1]), int(split.candidates.shape[1]))

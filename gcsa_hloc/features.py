@@ -26,7 +26,7 @@ import torch
 from tqdm import tqdm
 
 from . import logger
-from .io import FormatError, atomic_path, list_h5_names, read_image_list
+from .io import FormatError, atomic_path, list_h5_names, output_path, read_image_list
 
 confs = {
     "aliked-n16": {
@@ -267,11 +267,7 @@ def main(
     if isinstance(conf, str) or conf.get("model", {}).get("name") not in DETECTION_NOISE:
         return _run_hloc(conf, image_dir, export_dir, as_half, image_list, feature_path, overwrite)
     image_dir = Path(image_dir)
-    if feature_path is None:
-        if export_dir is None:
-            raise ValueError("Give either export_dir or feature_path.")
-        feature_path = Path(export_dir) / f"{conf['output']}.h5"
-    feature_path = Path(feature_path)
+    feature_path = output_path(feature_path, export_dir, conf, "feature_path")
     names = list_images(image_dir, image_list)
     missing = [n for n in names if not (image_dir / n).is_file()]
     if missing:

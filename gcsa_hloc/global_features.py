@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from . import logger
 from .features import hloc_module, read_features
-from .io import FormatError, atomic_path, list_h5_names, write_global_descriptors
+from .io import FormatError, atomic_path, list_h5_names, output_path, write_global_descriptors
 from .retrieval import parse_names
 
 confs = {
@@ -191,11 +191,7 @@ def main(
     if features is None or not Path(features).exists():
         raise FileNotFoundError(f"Local features file {features} does not exist.")
     features = Path(features)
-    if global_path is None:
-        if export_dir is None:
-            raise ValueError("Give either export_dir or global_path.")
-        global_path = Path(export_dir) / f"{conf['output']}.h5"
-    global_path = Path(global_path)
+    global_path = output_path(global_path, export_dir, conf, "global_path")
     all_names = list_h5_names(features)
     names = parse_names(None, image_list, all_names)
     absent = sorted(set(names) - set(all_names))

@@ -170,9 +170,32 @@ def find_pair(hfile: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
     raise KeyError(f"Pair ({name0}, {name1}) is not in the matches file {hfile.filename}.")
 
 
-def read_matches(path: Path | str, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
-    """Matches (K, 2) int64 [idx0, idx1] and their scores (K,), as hloc's get_matches."""
-    with h5py.File(str(path), "r", libver="latest") as fd:
+def output_path(path: Path | str | None, export_dir: Path | str | None, conf: dict, what: str
+                ) -> Path:
+    """hloc's output resolution: `path` if given, else export_dir/<conf["output"]>.h5."""
+    if path is not None:
+        return Path(path)
+    if export_dir is None:
+        raise ValueError(f"Give either export_dir or {what}.")
+    return Path(export_dir) / f"{conf['output']}.h5"
+
+
+@contextlib.contextmanager
+def opened_h5(h5: Path | str | h5py.File) -> Iterator[h5py.File]:
+    """An HDF5 file for reading: `h5` itself if already open (left open), else opened here."""
+    if isinstance(h5, h5py.File):
+        yield h5
+    else:
+        with h5py.File(str(h5), "r", libver="latest") as fd:
+            yield fd
+
+
+def read_matches(h5: Path | str | h5py.File, name0: str, name1: str
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Matches (K, 2) int64 [idx0, idx1] and their scores (K,), as hloc's get_matches.
+
+    `h5` may be an open file, so that reading many pairs opens it once."""
+    with opened_h5(h5) as fd:
         key, reverse = find_pair(fd, name0, name1)
         matches = fd[key]["matches0"].__array__()
         scores = fd[key]["matching_scores0"].__array__()

@@ -28,7 +28,8 @@ from tqdm import tqdm
 
 from . import logger
 from .features import device, hloc_module, lightglue_module, read_features
-from .io import (FormatError, atomic_path, find_pair, list_h5_names, names_to_pair, read_pairs)
+from .io import (FormatError, atomic_path, find_pair, list_h5_names, names_to_pair, read_matches,
+                 read_pairs)
 
 confs = {
     "aliked+lightglue": {
@@ -310,19 +311,13 @@ def read_matches_flat(matches: Path, pairs: Sequence[tuple[str, str]], min_score
     owner, idx0, idx1, scores = [], [], [], []
     with h5py.File(str(matches), "r", libver="latest") as fd:
         for i, (a, b) in enumerate(pairs):
-            key, reverse = find_pair(fd, a, b)
-            m0 = fd[key]["matches0"][()]
-            s0 = fd[key]["matching_scores0"][()]
-            valid = np.nonzero(m0 != -1)[0]
+            m, s = read_matches(fd, a, b)
             if min_score is not None:
-                valid = valid[s0[valid] >= min_score]
-            i0, i1 = valid, m0[valid].astype(np.int64)
-            if reverse:
-                i0, i1 = i1, i0
-            owner.append(np.full(len(valid), i, np.int64))
-            idx0.append(i0)
-            idx1.append(i1)
-            scores.append(s0[valid].astype(np.float32))
+                m, s = m[s >= min_score], s[s >= min_score]
+            owner.append(np.full(len(m), i, np.int64))
+            idx0.append(m[:, 0])
+            idx1.append(m[:, 1])
+            scores.append(s.astype(np.float32))
     if not pairs:
         empty = np.zeros(0, np.int64)
         return empty, empty, empty, np.zeros(0, np.float32)

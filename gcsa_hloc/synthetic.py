@@ -2,7 +2,10 @@
 
 Rooms on different floors reuse the same interior designs (textures, furniture), with only a few
 distinctive posters per room, so visual retrieval confuses floors, while WiFi/BT radios (strong
-floor attenuation) and poses separate them. Images are rendered by a vectorised numpy ray caster
+floor attenuation) and poses separate them. Each copy of a design is turned by a different
+multiple of 90 degrees about its room's vertical axis: identical views of two copies then differ
+by a rotation, so their matches fail the true epipolar geometry (a pure translation would satisfy
+it for x' = x, and ground-truth labels and localization would accept the wrong room). Images are rendered by a vectorised numpy ray caster
 of textured axis-aligned boxes; everything is written in LaMAR's Capture layout
 (shared/spec/lamar-capture.md): `map`, `query_val_phone`, `query_val_hololens`.
 """
@@ -28,9 +31,9 @@ _DEFAULT = dict(
     # building
     floors=3,
     rooms_per_floor=4,
-    designs=4,  # room r of floor f uses design (r + f) % designs
-    room_width=5.0,  # along x (rooms side by side along the corridor)
-    room_depth=6.0,  # along y
+    designs=4,  # room r of floor f uses design (r + f) % designs, turned by f quarter turns
+    room_width=5.5,  # along x (rooms side by side along the corridor)
+    room_depth=5.5,  # along y; square rooms allow quarter turns (else half turns only)
     room_height=2.8,
     floor_height=3.5,
     corridor_width=2.0,
@@ -139,6 +142,13 @@ def resolve_params(preset: str = "default", **overrides) -> dict:
     if min(params["room_width"], params["room_depth"]) < 3.0:
         raise ValueError("room_width and room_depth must be >= 3 m to leave room for cameras.")
     return params
+
+
+def design_turns(params: dict, floor: int) -> int:
+    """Quarter turns of the designs on `floor`: a different one per floor (up to 4 floors in
+    square rooms, 2 otherwise, where only half turns keep the room's footprint)."""
+    square = params["room_width"] == params["room_depth"]
+    return floor % 4 if square else 2 * (floor % 2)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -286,6 +296,20 @@ class Room:
     size: np.ndarray  # (3,)
     poster_surface: np.ndarray  # (P,) room face (0..5) that holds each poster
     posters: _TexturePool | None  # poster textures placed on those faces
+    turns: int = 0  # quarter turns (ccw) of the design about the room's vertical centre axis
+
+    def world_from_local(self) -> np.ndarray:
+        """T (4, 4) mapping design-frame (room-local) coordinates to world coordinates."""
+        a = self.turns * np.pi / 2
+        T = np.eye(4)
+        T[:3, :3] = _rot_z(a)
+        half = np.array([self.size[0] / 2, self.size[1] / 2, 0.0])
+        T[:3, 3] = self.origin + half - T[:3, :3] @ half
+        return T
+
+    def local_pose(self, cam_to_world: np.ndarray) -> np.ndarray:
+        """A camera-to-world pose as camera-to-design-frame pose."""
+        return np.linalg.inv(self.world_from_local()) @ cam_to_world
 
 
 @dataclass
@@ -403,7 +427,7 @@ def _poster(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
 
 
 def _room(rng: np.random.Generator, p: dict, floor: int, index: int, design: Design,
-          design_id: int) -> Room:
+          design_id: int, turns: int) -> Room:
     size = np.array([p["room_width"], p["room_depth"], p["room_height"]])
     origin = np.array([index * p["room_width"], 0.0, floor * p["floor_height"]])
     res = p["texture_res"]
@@ -422,7 +446,7 @@ def _room(rng: np.random.Generator, p: dict, floor: int, index: int, design: Des
     posters = None
     if textures:
         posters = _TexturePool.build(textures, np.array(extents), np.array(origins))
-    return Room(floor, index, design_id, origin, size, np.array(surfaces, np.int64), posters)
+    return Room(floor, index, design_id, origin, size, np.array(surfaces, np.int64), posters, turns)
 
 
 def _radio_sources(rng: np.random.Generator, p: dict) -> dict:
@@ -479,10 +503,11 @@ def build(params: dict, seed: int) -> Building:
     rooms = []
     for f in range(params["floors"]):
         for r in range(params["rooms_per_floor"]):
-            # shifted per floor: a design never repeats straight above itself, where a pure
-            # vertical offset would make its texture consistent with the true epipolar geometry
+            # shifted and turned per floor: identical views of two copies of a design differ by
+            # a rotation, which the true epipolar geometry of their matches does not allow
             d = (r + f) % params["designs"]
-            rooms.append(_room(np.random.default_rng([seed, 2, f, r]), params, f, r, designs[d], d))
+            rooms.append(_room(np.random.default_rng([seed, 2, f, r]), params, f, r, designs[d], d,
+                               design_turns(params, f)))
     radios = _radio_sources(np.random.default_rng([seed, 3]), params)
     return Building(params, designs, rooms, **radios)
 
@@ -526,7 +551,8 @@ def _box_candidates(room: Room, design: Design, K: np.ndarray, cam_to_world: np.
                     width: int, height: int) -> list[np.ndarray | None]:
     """Per furniture box, the pixel indices inside its projected bounding rectangle."""
     out = []
-    R, c = cam_to_world[:3, :3], cam_to_world[:3, 3] - room.origin
+    local = room.local_pose(cam_to_world)
+    R, c = local[:3, :3], local[:3, 3]
     for lo, hi in zip(design.boxes_min, design.boxes_max):
         corners = np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), -1).reshape(-1, 3)
         x = (corners - c) @ R
@@ -557,8 +583,9 @@ def render(building: Building, room_id: int, K: np.ndarray, cam_to_world: np.nda
     """Noise-free linear RGB (H, W, 3) float32 in [0, 1] and z-depth (H, W) of one camera."""
     room = building.rooms[room_id]
     design = building.designs[room.design]
-    rays = (_rays(K, width, height) @ cam_to_world[:3, :3].T).astype(np.float32)
-    o = np.broadcast_to((cam_to_world[:3, 3] - room.origin).astype(np.float32), rays.shape)
+    local = room.local_pose(cam_to_world)
+    rays = (_rays(K, width, height) @ local[:3, :3].T).astype(np.float32)
+    o = np.broadcast_to(local[:3, 3].astype(np.float32), rays.shape)
     cand = _box_candidates(room, design, K, cam_to_world, width, height)
     t, surf, axis = _cast(o, rays, room, design, cand)
     p = o + rays * t[:, None]
@@ -628,8 +655,9 @@ def _valid_view(building: Building, room_id: int, T: np.ndarray, K: np.ndarray, 
                 h: int) -> bool:
     """Whether a camera sees only surfaces farther than min_view_distance (coarse ray grid)."""
     room = building.rooms[room_id]
-    rays = _rays(K, w, h, step=max(1, min(w, h) // 6)) @ T[:3, :3].T
-    o = np.broadcast_to(T[:3, 3] - room.origin, rays.shape)
+    local = room.local_pose(T)
+    rays = _rays(K, w, h, step=max(1, min(w, h) // 6)) @ local[:3, :3].T
+    o = np.broadcast_to(local[:3, 3], rays.shape)
     t, _, _ = _cast(o, rays, room, building.designs[room.design])
     return bool(t.min() >= building.params["min_view_distance"] and np.median(t) >= 1.5)
 
@@ -645,7 +673,7 @@ def _free_position(rng: np.random.Generator, building: Building, room_id: int) -
         if np.any(np.all(inside, axis=1)):
             continue
         z = rng.uniform(p["camera_height_min"], p["camera_height_max"])
-        return room.origin + np.array([xy[0], xy[1], z])
+        return (room.world_from_local() @ np.array([xy[0], xy[1], z, 1.0]))[:3]
     raise RuntimeError(f"No free camera position in room {room_id}: too much furniture.")
 
 
@@ -1058,7 +1086,7 @@ def _scene_description(building: Building, preset: str, seed: int) -> dict:
         "seed": seed,
         "params": building.params,
         "rooms": [dict(floor=r.floor, room=r.index, design=r.design, origin=r.origin.tolist(),
-                       size=r.size.tolist()) for r in building.rooms],
+                       size=r.size.tolist(), turns=r.turns) for r in building.rooms],
         "radios": [dict(id=i, kind=k, floor=int(f), position=pos.tolist(), frequency_khz=int(fq))
                    for i, k, f, pos, fq in zip(building.radio_id, building.radio_kind,
                                                building.radio_floor, building.radio_pos,

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
 
+import numpy as np
 import torch
 import torch.distributed as dist
 from torch import Tensor, nn
@@ -57,6 +58,7 @@ _PAPER = dict(
     # stage 2: GNN with W frozen
     K=127, L=127, output_dim=512, num_heads=8, num_layers=1,
     input_dropout=0.7, attn_dropout=0.7, radio_dropout=0.7, weight_decay=1e-4, epochs=10,
+    query_radio_dropout=0.0,  # ours: P(a training query loses all its radio), 0 in the paper
     # both stages
     lr=1e-4, lr_decay=0.9, batch_size=32, num_bins=20, self_positive=True, amp=True, seed=0,
     val_batch_size=256,
@@ -71,17 +73,21 @@ CONFS: dict[str, dict[str, Any]] = {
         "output_dim": 768, "num_heads": 12, "input_dropout": 0.2, "attn_dropout": 0.2,
         "radio_dropout": 0.0, "weight_decay": 0.0, "epochs": 5,
     },
-    "cpu": {  # the synthetic default on 2 CPU cores
-        **_PAPER, "K1": 63, "proj_dim": 256, "epochs1": 6,
-        "K": 31, "L": 31, "output_dim": 128, "num_heads": 4,
-        "input_dropout": 0.2, "attn_dropout": 0.2, "radio_dropout": 0.3, "weight_decay": 1e-4,
-        "epochs": 12, "lr": 1e-3, "amp": False,
+    # The synthetic default on 2 CPU cores. Measured on it (closing note of issue 5): with 360 map
+    # images a learned W (8192 -> 256, 2 M parameters) memorises the map, and as the frozen input
+    # of stage 2 it costs 25 points of query_val mAP@10; so W is the identity here
+    # (proj_dim None: no stage 1) and stage 2 is regularised harder (weight decay 0.05).
+    "cpu": {
+        **_PAPER, "proj_dim": None, "K1": 64, "epochs1": 6,
+        "K": 63, "L": 63, "output_dim": 128, "num_heads": 4,
+        "input_dropout": 0.2, "attn_dropout": 0.2, "radio_dropout": 0.3, "weight_decay": 0.05,
+        "query_radio_dropout": 0.15, "epochs": 12, "lr": 1e-3, "amp": False,
     },
     "tiny": {  # tests and smoke runs on the tiny synthetic preset: seconds, not minutes
         **_PAPER, "K1": 15, "proj_dim": 64, "epochs1": 2,
         "K": 15, "L": 15, "output_dim": 32, "num_heads": 2,
         "input_dropout": 0.1, "attn_dropout": 0.1, "radio_dropout": 0.3, "weight_decay": 1e-4,
-        "epochs": 3, "lr": 1e-3, "amp": False,
+        "query_radio_dropout": 0.15, "epochs": 3, "lr": 1e-3, "amp": False,
     },
 }
 
@@ -111,6 +117,18 @@ def init_distributed(device: str | None = None) -> Dist:
     return Dist(0, 1, torch.device(device or ("cuda" if cuda else "cpu")))
 
 
+def fit_to_labels(conf: dict, labels: Path) -> dict:
+    """The training conf with K, K1 and L lowered to what the labelled candidates allow."""
+    with np.load(labels) as data:
+        available = data["topk"].shape[1]
+    fitted = {**conf, "K1": min(conf["K1"], available), "K": min(conf["K"], available)}
+    fitted["L"] = min(conf["L"], fitted["K"])
+    if fitted != conf:
+        logger.warning("Only %d labelled candidates per training query: training with K1=%d, K=%d, L=%d.",
+                       available, fitted["K1"], fitted["K"], fitted["L"])
+    return fitted
+
+
 def affinity_dim(affinities: Sequence[str], L: int) -> int:
     """Side features per node: L per database-only affinity, L+1 per with-query one."""
     check_names(affinities)
@@ -119,14 +137,15 @@ def affinity_dim(affinities: Sequence[str], L: int) -> int:
 
 def batch_inputs(
     table: Table, split: Split, rows: Tensor, n: int, affinities: Sequence[str],
-    radio_dropout: float = 0.0, affinity_conf: dict | None = None,
+    radio_dropout: float = 0.0, affinity_conf: dict | None = None, query_radio_dropout: float = 0.0,
 ) -> tuple[Tensor, list[Tensor], Tensor]:
     """Descriptors (B, 1+n, D), affinities and labels (B, n) of queries `rows` of `split`."""
     rows = rows.to(split.query.device)
     index = torch.cat([split.query[rows, None], split.candidates[rows, :n]], 1)
     affs = []
     if affinities:
-        affs = batch_affinities(list(affinities), table.side, index, radio_dropout, affinity_conf)
+        affs = batch_affinities(list(affinities), table.side, index, radio_dropout, affinity_conf,
+                                query_radio_dropout=query_radio_dropout)
     return table.desc[index], affs, split.labels[rows, :n]
 
 
@@ -252,7 +271,7 @@ def run_stage(
         for batch in tqdm(loader, desc=f"{name} epoch {epoch + 1}", disable=d.rank != 0):
             desc, affs, labels = batch_inputs(
                 table, train, batch, model.K, affinities, stage_conf.get("radio_dropout", 0.0),
-                conf["affinity_conf"],
+                conf["affinity_conf"], stage_conf.get("query_radio_dropout", 0.0),
             )
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
                 loss = net(desc, affs, labels)
@@ -344,7 +363,8 @@ def main(
     dims = dict(K=conf["K"], L=conf["L"], num_layers=conf["num_layers"],
                 num_heads=conf["num_heads"], attn_dropout_p=conf["attn_dropout"])
     stage2 = dict(affinities=affinities, weight_decay=conf["weight_decay"], epochs=conf["epochs"],
-                  radio_dropout=conf["radio_dropout"])
+                  radio_dropout=conf["radio_dropout"],
+                  query_radio_dropout=conf["query_radio_dropout"])
     torch.manual_seed(conf["seed"])  # model initialisation
     if method == "csa":
         model = GCSA.csa(D, conf["output_dim"], **dims)
@@ -353,7 +373,7 @@ def main(
         best = run_stage("csa", objective, table, train_split, val_split, conf, stage2, d,
                          output / "csa", dict(extra, train_conf=conf), overwrite)
     elif method == "gcsa":
-        w_state, proj_dim = {}, conf["proj_dim"]
+        w_state, proj_dim = {}, D if conf["proj_dim"] is None else conf["proj_dim"]
         if stage1_checkpoint is None and proj_dim == D:
             logger.info(f"proj_dim = descriptor dim {D}: W is the identity, no stage 1.")
         elif stage1_checkpoint is None:

@@ -129,7 +129,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         help="matcher of the ground-truth labelling (LightGlue is exact but slow)")
     parser.add_argument("--train_conf", default="cpu", choices=sorted(train.CONFS))
     parser.add_argument("--num_candidates", type=int, default=100)
-    parser.add_argument("--num_pairs_map", type=int, default=10)
+    parser.add_argument("--num_pairs_map", type=int, default=5)
     parser.add_argument("--num_loc", type=int, nargs="+", default=[1, 10])
     parser.add_argument("--num_label_candidates", type=int, default=64,
                         help="labelled candidates per training query (>= the train conf's K1)")
@@ -167,18 +167,6 @@ def split_labels(labels: Path, train_out: Path, val_out: Path, val_fraction: flo
                 np.savez(fd, **part)
 
 
-def fit_train_conf(conf: dict, labels: Path) -> dict:
-    """The training conf with K, K1 and L lowered to what the labelled candidates allow."""
-    with np.load(labels) as data:
-        available = data["topk"].shape[1]
-    fitted = {**conf, "K1": min(conf["K1"], available), "K": min(conf["K"], available)}
-    fitted["L"] = min(conf["L"], fitted["K"])
-    if fitted != conf:
-        logger.warning("Only %d labelled candidates per training query: training with K1=%d, K=%d, L=%d.",
-                       available, fitted["K1"], fitted["K"], fitted["L"])
-    return fitted
-
-
 def ranked_labels(pairs: Path, labels: dict, num: int) -> tuple[np.ndarray, np.ndarray]:
     """Relevance (Q, num) of each labelled query's ranked list in a pairs file, and num_pos."""
     retrieval = pairs_to_retrieval(read_pairs(pairs))
@@ -213,21 +201,30 @@ def oracle_pairs(path: Path, labels: dict, poses: dict[str, np.ndarray], num: in
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
-    """Run the whole pipeline; returns the results dict written to the JSON file."""
+    """Run the whole pipeline; returns the results dict written to the JSON file.
+
+    Bad input (not a LaMAR scene, a malformed file, a checkpoint for other descriptors, ...)
+    ends in SystemExit with the message, so the CLI exits non-zero without a traceback."""
     args = parse_args(argv)
+    try:
+        return run(args)
+    except (ValueError, FileNotFoundError) as e:  # FormatError is a ValueError
+        logger.debug("Pipeline stopped by bad input.", exc_info=True)
+        raise SystemExit(f"error: {e}") from e
+
+
+def run(args: argparse.Namespace) -> dict:
+    """The pipeline steps for parsed arguments (see the module docstring)."""
     rerankers = resolve_rerankers(args.reranker)
     pycolmap.logging.minloglevel = 1  # COLMAP's per-image INFO lines drown the progress bars
     timer = Timer()
-    try:
-        with timer("scene"):
-            scene = prepare_scene(args)
-        capture = Capture(scene)
-        query_sessions = select_query_sessions(capture, args.queries)
-        with timer("read capture"):
-            map_images = [r for r in capture.session(args.map_session).images() if r.cam_to_world is not None]
-            queries = {sid: capture.session(sid).query_images() for sid in query_sessions}
-    except (FormatError, FileNotFoundError) as e:
-        raise SystemExit(f"error: {e}") from e
+    with timer("scene"):
+        scene = prepare_scene(args)
+    capture = Capture(scene)
+    query_sessions = select_query_sessions(capture, args.queries)
+    with timer("read capture"):
+        map_images = [r for r in capture.session(args.map_session).images() if r.cam_to_world is not None]
+        queries = {sid: capture.session(sid).query_images() for sid in query_sessions}
     if not map_images:
         raise SystemExit(f"error: the session {args.map_session} of {scene} has no image with a known pose.")
     out = Path(args.outputs) / scene.name
@@ -307,7 +304,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
         labels_fit, labels_sel = out / f"labels-fit-{key_labels}.npz", out / f"labels-select-{key_labels}.npz"
         if not labels_sel.exists():
             split_labels(labels_all, labels_fit, labels_sel, 0.15, args.seed)
-        train_conf = fit_train_conf(train.CONFS[args.train_conf], labels_fit)
+        train_conf = train.fit_to_labels(train.CONFS[args.train_conf], labels_fit)
         for method in needs_training:
             with timer(f"training ({method})"):
                 checkpoints[method] = train.main(

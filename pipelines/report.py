@@ -39,8 +39,9 @@ def write_json(path: Path, results: dict) -> None:
         tmp.write_text(json.dumps(results, indent=2, sort_keys=False) + "\n")
 
 
-def plot_recall_curves(path: Path, errors: dict, max_translation: float = 2.0) -> None:
-    """PNG of recall (rotation < 5°) against the translation threshold, per device and top-k.
+def plot_recall_curves(path: Path, errors: dict, max_translation: float = 5.0) -> None:
+    """PNG of recall (rotation < 5°) against the translation threshold (log scale, 1 cm up to
+    `max_translation`), per device and top-k.
 
     `errors[reranker][device][topk] = (rotation_deg (Q,), translation_m (Q,))`, inf = failure.
     """
@@ -54,7 +55,7 @@ def plot_recall_curves(path: Path, errors: dict, max_translation: float = 2.0) -
     fig, axes = plt.subplots(
         len(tops), len(devices), figsize=(5 * len(devices), 3.6 * len(tops)), squeeze=False
     )
-    ths = np.linspace(0, max_translation, 201)
+    ths = np.geomspace(0.01, max_translation, 201)
     for i, top in enumerate(tops):
         for j, device in enumerate(devices):
             ax = axes[i, j]
@@ -65,11 +66,12 @@ def plot_recall_curves(path: Path, errors: dict, max_translation: float = 2.0) -
                 ok = (rot[None] < 5.0) & (trans[None] < ths[:, None])
                 ax.plot(ths, 100 * ok.mean(1) if len(rot) else 0 * ths, label=name)
             ax.set_title(f"{device}, {top}")
+            ax.set_xscale("log")
             ax.set_xlabel("translation threshold [m] (rotation < 5°)")
             ax.set_ylabel("recall [%]")
             ax.set_ylim(0, 100)
             ax.grid(alpha=0.3)
-            ax.legend(fontsize=7)
+            ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, format="png", dpi=110)

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from gcsa_hloc.affinity import (
-    apply_radio_dropout, batch_affinities, heading_affinity, positional_db, radio_affinity,
+    apply_radio_dropout, batch_affinities, drop_query_radio, heading_affinity, positional_db, radio_affinity,
 )
 from gcsa_hloc.geometry import camera_heading, fov_overlap, sector_overlap
 from gcsa_hloc.side_info import DELTA_MAX, SideInfo
@@ -141,6 +141,17 @@ def test_radio_dropout():
     gen = torch.Generator().manual_seed(0)
     many = apply_radio_dropout(torch.full((1, 1000, 1), 5.0), 0.3, gen)
     assert 0.25 < float(many.eq(DELTA_MAX).float().mean()) < 0.35
+
+
+def test_query_radio_dropout_empties_whole_query_descriptors():
+    radio = torch.full((2000, 3, 4), 20.0)
+    gen = torch.Generator().manual_seed(0)
+    out = drop_query_radio(radio, 0.15, gen)
+    dropped = out[:, 0].eq(DELTA_MAX).all(-1)
+    assert 0.12 < float(dropped.float().mean()) < 0.18
+    assert out[:, 0].eq(DELTA_MAX).any(-1).eq(dropped).all()  # all or nothing per query
+    assert torch.equal(out[:, 1:], radio[:, 1:]) and radio.eq(20.0).all()  # candidates, input kept
+    assert torch.equal(drop_query_radio(radio, 0.0), radio)
 
 
 def test_heading_affinity():

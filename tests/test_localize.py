@@ -208,7 +208,7 @@ def room(tiny_scene, tmp_path_factory):
 def test_held_out_map_images_localize(room):
     """Leave each phone image of the room out of the map, triangulate the rest, localize it."""
     phones = [n for n in room["names"] if "/ios_" in n]
-    good, errors = 0, []
+    supported, errors = 0, []
     for held in phones:
         rest = [n for n in room["names"] if n != held]
         pairs = room["out"] / "pairs-map.txt"
@@ -226,10 +226,12 @@ def test_held_out_map_images_localize(room):
             continue
         rot, dist = pose_errors(res[held]["cam_to_world"], room["records"][held].cam_to_world)
         errors.append((held[-16:], res[held]["num_inliers"], round(rot, 3), round(dist, 4)))
-        good += rot < 1.0 and dist < 0.1
-        if res[held]["num_inliers"] >= 20:  # well-supported poses are never far off
-            assert rot < 5.0 and dist < 0.5, errors
-    assert good >= len(phones) - 2, errors
+        if res[held]["num_inliers"] >= 20:  # well-supported poses are precise
+            supported += 1
+            assert rot < 1.0 and dist < 0.1, errors
+    # the tiny scene has 4 views per room and subsession, headings spread all around: a held-out
+    # view may overlap no other (then a handful of chance inliers, and a wrong pose)
+    assert supported >= len(phones) / 2, errors
 
 
 def test_results_file_roundtrip_and_bad_line(tmp_path):

@@ -1,12 +1,15 @@
 """End to end: pipelines.lamar_localize on the tiny synthetic scene, every re-ranker."""
 import json
+import logging
+import shutil
 
 import numpy as np
 import pytest
 
 from gcsa_hloc.io import pairs_to_retrieval, read_global_descriptors, read_pairs
+from gcsa_hloc.model import GCSA, save_checkpoint
 from gcsa_hloc.rerank import RERANKERS
-from pipelines import lamar_localize
+from pipelines import compare_rerankers, lamar_localize
 
 ARGS = ["--train_conf", "tiny", "--num_label_candidates", "16",
         "--num_pairs_map", "5"]
@@ -58,18 +61,47 @@ def test_none_reproduces_hloc_retrieval(run):
         assert got == [names[i] for i in order]
 
 
-def test_oracle_retrieval_localizes_better_than_visual_retrieval(run):
-    """Pairs from the true poses localize at least as well as plain retrieval, and most queries.
-
-    The issue asks for near 100 %; on the tiny scene the oracle reaches 50-86 % (few inliers on
-    the grayscale rig views, see the closing note), so this checks the weaker property.
-    """
+def test_oracle_retrieval_localizes_nearly_every_query(run):
+    """Pairs from the true poses localize (nearly) every query: the localization part works."""
     _, _, results = run
     oracle = results["rerankers"]["oracle"]["localization"]
     none = results["rerankers"]["none"]["localization"]
     for device in oracle:
+        assert oracle[device]["top10"]["5deg_1m"] >= 85.0, (device, oracle[device])
         assert oracle[device]["top1"]["5deg_1m"] >= none[device]["top1"]["5deg_1m"], device
-        assert oracle[device]["top1"]["5deg_1m"] >= 50.0, (device, oracle[device])
+
+
+def scene_copy(run, tmp_path, name):
+    """The tiny scene under another name, with the module run's outputs copied as its cache."""
+    scene, out, _ = run
+    copy = tmp_path / name
+    shutil.copytree(scene, copy)
+    shutil.copytree(out, tmp_path / "outputs" / name)
+    return copy
+
+
+def test_query_session_without_ground_truth_is_localized_not_evaluated(run, tmp_path, caplog):
+    scene = scene_copy(run, tmp_path, "tiny-nogt")
+    (scene / "sessions/query_val_phone/proc/alignment_trajectories.txt").unlink()
+    pattern = "results-none-*-top1-*_query_val_phone.txt"
+    cached = set((tmp_path / "outputs" / scene.name).glob(pattern))
+    with caplog.at_level(logging.WARNING, logger="gcsa_hloc"):
+        results = lamar_localize.main(
+            ["--scene_dir", str(scene), "--outputs", str(tmp_path / "outputs"), "--reranker", "none",
+             "--queries", "query_val_phone", *ARGS])
+    assert "query_val_phone has no ground truth" in caplog.text
+    assert results["rerankers"]["none"]["localization"] == {}
+    [poses] = set((tmp_path / "outputs" / scene.name).glob(pattern)) - cached
+    lines = [line for line in poses.read_text().splitlines() if not line.startswith("#")]
+    assert 0 < len(lines) <= 8  # localized phone queries (no fallback pose for failures)
+
+
+def test_checkpoint_for_another_descriptor_exits_with_message(run, tmp_path):
+    scene = scene_copy(run, tmp_path, "tiny-ckpt")
+    ckpt = save_checkpoint(tmp_path / "gcsa16.pt", GCSA(16, 16, 8, 4, 4, 1, 2, 4 + 5), ["positional-db", "radio"])
+    with pytest.raises(SystemExit, match="error: .*16-D"):
+        lamar_localize.main(["--scene_dir", str(scene), "--outputs", str(tmp_path / "outputs"),
+                             "--reranker", "gcsa", "--checkpoint", str(ckpt), *ARGS])
 
 
 def test_warm_rerun_recomputes_nothing(run, capsys):
@@ -81,6 +113,19 @@ def test_warm_rerun_recomputes_nothing(run, capsys):
     assert again == results
     after = {p: p.stat().st_mtime_ns for p in before}
     assert after == before
+
+
+def test_comparison_trains_variants_and_tables_every_reranker(run):
+    _, out, _ = run
+    report = compare_rerankers.main(out, train_conf="tiny", variants=["csa", "gcsa +radio"])
+    results = report["results"]
+    assert {"none", "aqe", "alpha_qe", "superglobal", "radio_filter", "csa", "gcsa +radio",
+            "gcsa +radio (stage 1 only)"} <= set(results)
+    assert all(0 <= m["mAP@10"] <= 1 for m in results.values())
+    assert report["num_queries"] == 15  # the query_val images of the tiny scene
+    assert (out / "compare" / "tiny.png").stat().st_size > 0
+    with pytest.raises(SystemExit, match="holds 0 files"):
+        compare_rerankers.cli(["--outputs", str(out / "compare")])
 
 
 def test_bad_scene_dir_exits_with_message(tmp_path):

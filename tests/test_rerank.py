@@ -157,6 +157,23 @@ def test_gcsa_same_order_after_save_and_reload(tmp_path, learned_inputs):
     assert r.needs == ("pose", "radio") and r.needs_query_side and r.min_candidates == K
 
 
+def test_gcsa_computes_affinities_as_trained(tmp_path, learned_inputs):
+    """The checkpoint's affinity_conf (e.g. MSLS's 50 m FoV radius) is used at re-ranking time."""
+    side, index, desc = learned_inputs
+    torch.manual_seed(0)
+    model = GCSA(D, 8, 16, K, L, 1, 2, aff_dim=L + L + 1).eval()
+    trained = {"radius": 1.0, "radio_beta": 1e-2}
+    path = save_checkpoint(tmp_path / "gcsa.pt", model, AFF, affinity_conf=trained)
+    r = get_reranker("gcsa", {"device": "cpu"}, path)
+    assert r.affinity_conf == trained
+    _, scores = r.rerank(desc[:, 0], desc[:, 1:], side, index)
+    for conf, same in ((trained, True), (None, False)):
+        direct = model.scores(desc[:, : K + 1], batch_affinities(AFF, side, index[:, : K + 1], conf=conf))
+        assert torch.allclose(torch.sort(direct, 1, descending=True).values, scores[:, :K]) == same
+    override = get_reranker("gcsa", {"device": "cpu", "affinity_conf": {"radius": 3.0}}, path)
+    assert override.affinity_conf == {"radius": 3.0, "radio_beta": 1e-2}
+
+
 def test_csa_and_checkpoint_errors(tmp_path, learned_inputs):
     side, index, desc = learned_inputs
     csa_path = save_checkpoint(tmp_path / "csa.pt", GCSA.csa(D, 16, K, L, 1, 2), [])

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from gcsa_hloc import synthetic
-from gcsa_hloc.geometry import invert_pose, pose_matrix
+from gcsa_hloc.geometry import fundamental_matrix, invert_pose, pose_matrix, sampson_error_sq
 
 # A very small scene for tests that generate their own (a few seconds each).
 MICRO = dict(
@@ -322,3 +322,30 @@ def test_overrides_take_effect(tmp_path):
     assert json.loads((root / "synthetic_scene.json").read_text())["params"]["floors"] == 1
     with pytest.raises(FileExistsError):
         synthetic.generate(root, preset="tiny", **MICRO)
+
+
+def test_design_copies_are_turned_so_their_matches_fail_the_true_geometry():
+    """Two copies of a design look the same from matching viewpoints, but those viewpoints differ
+    by a rotation: pixel-identical matches x' = x then have large Sampson errors under the true
+    relative pose (with a pure translation they would have none and labels would accept them)."""
+    params = synthetic.resolve_params("tiny", posters_per_room=0)
+    b = synthetic.build(params, seed=0)
+    first, copy = [r for r in b.rooms if r.design == 0]
+    assert first.floor != copy.floor and first.turns != copy.turns
+    K = np.array([[150.0, 0, 80], [0, 150, 60], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = synthetic.look_rotation(np.deg2rad(30), np.deg2rad(3))
+    T[:3, 3] = first.origin + np.array([2.0, 1.5, 1.4])
+    T_copy = copy.world_from_local() @ first.local_pose(T)
+    assert np.all(T_copy[:3, 3] > copy.origin) and np.all(T_copy[:3, 3] < copy.origin + copy.size)
+    img, _ = synthetic.render(b, b.rooms.index(first), K, T, 160, 120)
+    img_copy, _ = synthetic.render(b, b.rooms.index(copy), K, T_copy, 160, 120)
+    assert np.abs(img - img_copy).max() < 1e-4
+    v, u = np.mgrid[0:120:8, 0:160:8]
+    x = np.stack([u.ravel() + 0.5, v.ravel() + 0.5], -1).astype(float)
+    err = sampson_error_sq(fundamental_matrix(K, K, T, T_copy), x, x)
+    assert np.median(err) > 10 * 12.0  # tau^2 of the labels
+    # the same test with a pure translation between the viewpoints accepts every match
+    T_shift = T.copy()
+    T_shift[:3, 3] += copy.origin - first.origin
+    assert np.median(sampson_error_sq(fundamental_matrix(K, K, T, T_shift), x, x)) < 1e-6

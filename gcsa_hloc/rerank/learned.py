@@ -43,6 +43,8 @@ class GCSAReranker(Reranker):
                 f"Checkpoint {self.checkpoint} was trained for affinities {self.affinity}, "
                 f"expected {list(expected)}: use a checkpoint for this affinity set."
             )
+        # the affinities as trained (FoV radius, radio beta, ...), unless the conf overrides them
+        self.affinity_conf = {**(ckpt.get("affinity_conf") or {}), **(self.conf["affinity_conf"] or {})}
         self.needs = tuple(sorted({NEEDS[a][0] for a in self.affinity}))
         self.needs_query_side = any(NEEDS[a][1] == "all" for a in self.affinity)
         self.min_candidates = max(self.model.K, self.model.L)
@@ -71,7 +73,7 @@ class GCSAReranker(Reranker):
         desc = torch.cat([query[:, None], candidates[:, :K]], 1).to(self.device, torch.float32)
         affs = []
         if self.affinity:
-            affs = batch_affinities(self.affinity, side, index[:, : K + 1], 0.0, self.conf["affinity_conf"])
+            affs = batch_affinities(self.affinity, side, index[:, : K + 1], 0.0, self.affinity_conf)
             affs = [a.to(self.device) for a in affs]
         with torch.no_grad():
             sim = self.model.scores(desc, affs).float().to(candidates.device)
