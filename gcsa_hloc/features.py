@@ -26,7 +26,7 @@ import torch
 from tqdm import tqdm
 
 from . import logger
-from .io import FormatError, atomic_path, list_h5_names, output_path, read_image_list
+from .io import FormatError, atomic_path, list_h5_names, opened_h5, output_path, read_image_list
 
 confs = {
     "aliked-n16": {
@@ -217,13 +217,10 @@ def read_keypoints(path: Path, names: Iterable[str]) -> dict[str, tuple[np.ndarr
 
 def read_features(path: Path, name: str, hfile: h5py.File | None = None) -> dict[str, np.ndarray]:
     """All datasets of image `name` (descriptors (D, N)), checked with `check_features`."""
-    if hfile is None:
-        with h5py.File(str(path), "r", libver="latest") as fd:
-            return read_features(path, name, fd)
-    if name not in hfile:
-        raise KeyError(f"Image {name} is not in the features file {path}.")
-    grp = hfile[name]
-    feats = {k: v[()] for k, v in grp.items() if isinstance(v, h5py.Dataset)}
+    with opened_h5(path if hfile is None else hfile) as fd:
+        if name not in fd:
+            raise KeyError(f"Image {name} is not in the features file {path}.")
+        feats = {k: v[()] for k, v in fd[name].items() if isinstance(v, h5py.Dataset)}
     check_features(path, name, feats)
     return feats
 

@@ -5,9 +5,10 @@ distinctive posters per room, so visual retrieval confuses floors, while WiFi/BT
 floor attenuation) and poses separate them. Each copy of a design is turned by a different
 multiple of 90 degrees about its room's vertical axis: identical views of two copies then differ
 by a rotation, so their matches fail the true epipolar geometry (a pure translation would satisfy
-it for x' = x, and ground-truth labels and localization would accept the wrong room). Images are rendered by a vectorised numpy ray caster
-of textured axis-aligned boxes; everything is written in LaMAR's Capture layout
-(shared/spec/lamar-capture.md): `map`, `query_val_phone`, `query_val_hololens`.
+it for x' = x, and ground-truth labels and localization would accept the wrong room). Images are
+rendered by a vectorised numpy ray caster of textured axis-aligned boxes; everything is written
+in LaMAR's Capture layout (shared/spec/lamar-capture.md): `map`, `query_val_phone`,
+`query_val_hololens`.
 """
 from __future__ import annotations
 
@@ -547,12 +548,12 @@ def _cast(origins: np.ndarray, dirs: np.ndarray, room: Room, design: Design,
     return t, surf, axis
 
 
-def _box_candidates(room: Room, design: Design, K: np.ndarray, cam_to_world: np.ndarray,
+def _box_candidates(design: Design, K: np.ndarray, cam_to_local: np.ndarray,
                     width: int, height: int) -> list[np.ndarray | None]:
-    """Per furniture box, the pixel indices inside its projected bounding rectangle."""
+    """Per furniture box, the pixel indices inside its projected bounding rectangle
+    (`cam_to_local`: the camera pose in the design's frame, `Room.local_pose`)."""
     out = []
-    local = room.local_pose(cam_to_world)
-    R, c = local[:3, :3], local[:3, 3]
+    R, c = cam_to_local[:3, :3], cam_to_local[:3, 3]
     for lo, hi in zip(design.boxes_min, design.boxes_max):
         corners = np.stack(np.meshgrid(*zip(lo, hi), indexing="ij"), -1).reshape(-1, 3)
         x = (corners - c) @ R
@@ -586,7 +587,7 @@ def render(building: Building, room_id: int, K: np.ndarray, cam_to_world: np.nda
     local = room.local_pose(cam_to_world)
     rays = (_rays(K, width, height) @ local[:3, :3].T).astype(np.float32)
     o = np.broadcast_to(local[:3, 3].astype(np.float32), rays.shape)
-    cand = _box_candidates(room, design, K, cam_to_world, width, height)
+    cand = _box_candidates(design, K, local, width, height)
     t, surf, axis = _cast(o, rays, room, design, cand)
     p = o + rays * t[:, None]
     uv = np.stack([np.where(axis == 0, p[:, 1], p[:, 0]), np.where(axis == 2, p[:, 1], p[:, 2])],

@@ -75,7 +75,7 @@ CONFS: dict[str, dict[str, Any]] = {
     },
     # The synthetic default on 2 CPU cores. Measured on it (closing note of issue 5): with 360 map
     # images a learned W (8192 -> 256, 2 M parameters) memorises the map, and as the frozen input
-    # of stage 2 it costs 25 points of query_val mAP@10; so W is the identity here
+    # of stage 2 it costs 17 points of query_val mAP@10 (55.1 -> 37.9); so W is the identity here
     # (proj_dim None: no stage 1) and stage 2 is regularised harder (weight decay 0.05).
     "cpu": {
         **_PAPER, "proj_dim": None, "K1": 64, "epochs1": 6,

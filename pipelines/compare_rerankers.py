@@ -28,9 +28,9 @@ VARIANTS: dict[str, tuple[str, dict]] = {
 }
 
 
-def find_one(folder: Path, pattern: str, exclude: str | None = None) -> Path:
+def find_one(folder: Path, pattern: str) -> Path:
     """The single file of `folder` matching `pattern`; ValueError if there are none or several."""
-    found = sorted(p for p in folder.glob(pattern) if exclude is None or exclude not in p.name)
+    found = sorted(folder.glob(pattern))
     if len(found) != 1:
         raise ValueError(f"{folder} holds {len(found)} files {pattern} ({[p.name for p in found]}): "
                          "pass the file explicitly.")
@@ -66,8 +66,9 @@ def main(
         logger.info("Training %s into %s.", label, out)
         checkpoints[label] = train.main(conf, fit, [select], [global_descriptors], out,
                                         side_info=side_info, method=method)
-        if conf["proj_dim"] is not None and method == "gcsa":
-            checkpoints[f"{label} (stage 1 only)"] = out / "stage1" / "best.pt"
+        stage1 = out / "stage1" / "best.pt"  # absent where W is the identity
+        if method == "gcsa" and stage1.exists():
+            checkpoints[f"{label} (stage 1 only)"] = stage1
     return evaluate.main([val], [global_descriptors], outputs / "compare" / f"{train_conf}.json",
                          side_info=side_info, checkpoints=checkpoints)
 
