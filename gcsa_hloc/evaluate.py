@@ -112,6 +112,20 @@ def pose_recall(
     }
 
 
+def ranked_relevance(retrieval: Mapping[str, Sequence[str]], labels: Mapping[str, np.ndarray],
+                     num: int) -> tuple[np.ndarray, np.ndarray]:
+    """Relevance (Q, num) of each labelled query's ranked list (`{query: [db, ...]}`, e.g. a
+    pairs file) by its labels, and the labels' num_pos; unlabelled candidates count as not
+    relevant."""
+    db_index = {n: i for i, n in enumerate(labels["db_names"])}
+    rel = np.zeros((len(labels["query_names"]), num), bool)
+    for qi, q in enumerate(labels["query_names"]):
+        known = dict(zip(labels["topk"][qi].tolist(), labels["labels"][qi].tolist()))
+        ranked = [db_index[n] for n in retrieval.get(str(q), [])][:num]
+        rel[qi, : len(ranked)] = [known.get(j, False) for j in ranked]
+    return rel, labels["num_pos"]
+
+
 def load_labels(path: Path | str) -> dict[str, np.ndarray]:
     """Read and check a ground-truth .npz (topk, labels, num_pos, query_names, db_names)."""
     path = Path(path)

@@ -26,7 +26,7 @@ import torch
 from tqdm import tqdm
 
 from . import logger
-from .io import FormatError, atomic_path, list_h5_names, opened_h5, output_path, read_image_list
+from .io import FormatError, H5Appender, opened_h5, output_path, read_image_list
 
 confs = {
     "aliked-n16": {
@@ -58,6 +58,7 @@ confs = {
 DEFAULT_CONF = "aliked-n16"
 # Keypoint detection noise in pixels (hloc: SuperPoint 2, others 1), scaled by the resize factor.
 DETECTION_NOISE = {"aliked": 1.0, "disk": 1.0}
+REQUIRED = ("keypoints", "descriptors", "image_size")  # datasets of a complete item
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".JPG", ".JPEG", ".PNG")
 
 
@@ -204,7 +205,7 @@ def read_keypoints(path: Path, names: Iterable[str]) -> dict[str, tuple[np.ndarr
     """{name: (keypoints (N, 2) float64, uncertainty)} read from one open file and checked;
     the uncertainty defaults to 1 when the attribute is missing (as hloc)."""
     out = {}
-    with h5py.File(str(path), "r", libver="latest") as fd:
+    with opened_h5(path) as fd:
         for name in names:
             if name not in fd or "keypoints" not in fd[name] or "image_size" not in fd[name]:
                 raise KeyError(f"Image {name} has no keypoints/image_size in {path}.")
@@ -271,27 +272,23 @@ def main(
         raise FileNotFoundError(
             f"{len(missing)} image(s) of the list do not exist in {image_dir}, e.g. {missing[:3]}"
         )
-    done = set(list_h5_names(feature_path)) if feature_path.exists() and not overwrite else set()
-    todo = [n for n in names if n not in done]
-    if not todo:
-        logger.info("All %d images already in %s.", len(names), feature_path)
-        return feature_path
-    logger.info("Extracting %s features of %d images into %s.", conf["model"]["name"], len(todo),
-                feature_path)
-    model = build_extractor(conf["model"])
     half = np.float16 if as_half else np.float32
-    with atomic_path(feature_path, copy_existing=True) as tmp:
-        with h5py.File(str(tmp), "a", libver="latest") as fd:
-            for name in tqdm(todo, desc="features", smoothing=0.1):
-                feats = extract_image(model, read_image(image_dir / name, name), conf)
-                if name in fd:
-                    del fd[name]
-                grp = fd.create_group(name)
-                kp = grp.create_dataset("keypoints", data=feats["keypoints"])
-                kp.attrs["uncertainty"] = feats["uncertainty"]
-                grp.create_dataset("descriptors", data=feats["descriptors"].astype(half))
-                grp.create_dataset("keypoint_scores", data=feats["keypoint_scores"].astype(half))
-                grp.create_dataset("image_size", data=feats["image_size"])
+    with H5Appender(feature_path, REQUIRED, batch_size=64, overwrite=overwrite) as output:
+        todo = [n for n in names if n not in output.done]
+        if not todo:
+            logger.info("All %d images already in %s.", len(names), feature_path)
+            return feature_path
+        logger.info("Extracting %s features of %d images into %s.", conf["model"]["name"],
+                    len(todo), feature_path)
+        model = build_extractor(conf["model"])
+        for name in tqdm(todo, desc="features", smoothing=0.1):
+            feats = extract_image(model, read_image(image_dir / name, name), conf)
+            output.add(name, {
+                "keypoints": feats["keypoints"],
+                "descriptors": feats["descriptors"].astype(half),
+                "keypoint_scores": feats["keypoint_scores"].astype(half),
+                "image_size": feats["image_size"],  # last: the item is complete once it exists
+            }, attrs={"keypoints": {"uncertainty": feats["uncertainty"]}})
     logger.info("Finished extracting features into %s.", feature_path)
     return feature_path
 

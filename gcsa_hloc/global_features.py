@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from . import logger
 from .features import hloc_module, read_features
-from .io import FormatError, atomic_path, list_h5_names, output_path, write_global_descriptors
+from .io import FormatError, H5Appender, atomic_path, list_h5_names, opened_h5, output_path
 from .retrieval import parse_names
 
 confs = {
@@ -119,7 +119,7 @@ def fit_vocabulary(features: Path, names: Sequence[str], conf: dict) -> np.ndarr
     per_image = max(1, int(np.ceil(conf["max_fit_descriptors"] / max(len(names), 1))))
     rng = np.random.default_rng(conf["seed"])
     sample = []
-    with h5py.File(str(features), "r", libver="latest") as fd:
+    with opened_h5(features) as fd:
         for name in tqdm(names, desc="vocabulary sample", smoothing=0.1):
             desc = _descriptors(features, fd, name)
             if len(desc) > per_image:
@@ -209,28 +209,28 @@ def main(
             f"{len(absent)} vocabulary image(s) are not in {features}, e.g. {absent[:3]}"
         )
     vocab_file = Path(vocabulary) if vocabulary is not None else vocabulary_path(global_path)
-    done = set(list_h5_names(global_path)) if global_path.exists() and not overwrite else set()
-    todo = [n for n in names if n not in done]
-    if not todo:
-        logger.info("All %d images already in %s.", len(names), global_path)
-        return global_path
-    centres = torch.from_numpy(load_or_fit_vocabulary(vocab_file, features, fit_names, conf))
-    out, sizes = [], []
-    with h5py.File(str(features), "r", libver="latest") as fd:
-        for s in tqdm(range(0, len(todo), conf["batch_size"]), desc="vlad", smoothing=0.1):
-            batch = todo[s:s + conf["batch_size"]]
-            feats = [read_features(features, n, fd) for n in batch]
-            dims = {f["descriptors"].shape[0] for f in feats}
-            if dims != {centres.shape[1]}:
-                raise FormatError(
-                    f"Descriptors in {features} have dimension(s) {sorted(dims)}, the vocabulary "
-                    f"{vocab_file} has {centres.shape[1]}."
-                )
-            desc = [torch.from_numpy(f["descriptors"].T.astype(np.float32)) for f in feats]
-            out.append(vlad(desc, centres, conf["power"]).numpy())
-            sizes += [f["image_size"] for f in feats]
-    write_global_descriptors(global_path, todo, np.concatenate(out), np.stack(sizes), as_half)
-    logger.info("Wrote %d VLAD descriptors (%d-D) to %s.", len(todo), out[0].shape[1], global_path)
+    dtype = np.float16 if as_half else np.float32
+    with H5Appender(global_path, ("global_descriptor",), overwrite=overwrite) as output:
+        todo = [n for n in names if n not in output.done]
+        if not todo:
+            logger.info("All %d images already in %s.", len(names), global_path)
+            return global_path
+        centres = torch.from_numpy(load_or_fit_vocabulary(vocab_file, features, fit_names, conf))
+        with opened_h5(features) as fd:
+            for s in tqdm(range(0, len(todo), conf["batch_size"]), desc="vlad", smoothing=0.1):
+                batch = todo[s:s + conf["batch_size"]]
+                feats = [read_features(features, n, fd) for n in batch]
+                dims = {f["descriptors"].shape[0] for f in feats}
+                if dims != {centres.shape[1]}:
+                    raise FormatError(
+                        f"Descriptors in {features} have dimension(s) {sorted(dims)}, the "
+                        f"vocabulary {vocab_file} has {centres.shape[1]}."
+                    )
+                desc = [torch.from_numpy(f["descriptors"].T.astype(np.float32)) for f in feats]
+                for name, vec, f in zip(batch, vlad(desc, centres, conf["power"]).numpy(), feats):
+                    output.add(name, {"global_descriptor": vec.astype(dtype),
+                                      "image_size": np.asarray(f["image_size"], np.int64)})
+    logger.info("Wrote %d VLAD descriptors (%d-D) to %s.", len(todo), len(vec), global_path)
     return global_path
 
 

@@ -8,7 +8,13 @@ S = sum_i (tau^2 - min(eps_i^2, tau^2)) with tau^2 = 12, and it is relevant iff 
 Candidates are the top-N database images by global-descriptor similarity
 (`gcsa_hloc.retrieval.topk_similar`):
 - `train`: each map image against the map minus the images of its own subsession;
-- `val`: the query_val sessions' images (rigs expanded to cameras) against the map.
+- `val`: the query_val sessions' images (rigs expanded to cameras) against the map;
+- `main_from_model` (`--reference_sfm`, no Capture: hloc's COLMAP reference model, binary or
+  text): every posed model image against the model minus its own neighbouring frames, i.e.
+  the images of the same sequence (LaMAR subsession, else image folder) at most
+  `exclude_frames` (10) frames apart, frames numbered by the last digits of the file stem.
+  A whole-sequence rule would remove every candidate of single-folder datasets (Aachen's
+  `db/`); a window keeps revisits of a place later in the same recording as positives.
 Output `.npz` (reference layout plus names): `topk` (Q, N) int64 indices into `db_names`,
 `labels` (Q, N) bool, `num_pos` (Q,), `query_names` (Q,), `db_names` (M,), `scores` (Q, N)
 float32 Sampson scores, `similarity` (Q, N) float32 retrieval scores. `num_pos` counts the
@@ -21,6 +27,7 @@ random subset of the queries); the `mnn` matcher labels ~100x faster than LightG
 from __future__ import annotations
 
 import argparse
+import re
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -31,16 +38,19 @@ import torch
 from . import logger
 from .capture import Capture, ImageRecord
 from .features import read_keypoints
-from .geometry import fundamental_matrix, sampson_error_sq
+from .geometry import fov_overlap, fundamental_matrix, invert_pose, sampson_error_sq
 from .io import FormatError, atomic_path, read_global_descriptors, write_pairs
 from .matching import confs as matcher_confs
 from .matching import main as match
 from .matching import read_matches_flat
+from .retrieval import (InvalidFn, combine_masks, name_mask, subsession_mask, subsession_of_name,
+                        topk_similar)
 
 TAU2 = 12.0  # squared Sampson error cap, pixels^2
 MIN_SCORE = 120.0  # relevance threshold on S
 PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 VAL_SESSIONS = ("query_val_phone", "query_val_hololens")
+EXCLUDE_FRAMES = 10  # reference-model labels: same-sequence candidates within this many frames
 
 
 def ideal_pixels(camera: pycolmap.Camera, keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -164,18 +174,28 @@ def candidates(
     """Top candidate indices (Q, N) into `db` and their similarities (Q, N), best first.
 
     Excluded: the query itself and, with `exclude_own_subsession`, the images of the query's
-    subsession. N = min(num_candidates, fewest valid candidates of any query). Any hloc
-    global descriptor file works (negative similarities are kept).
+    subsession (see `candidates_by_name`).
     """
-    from .retrieval import combine_masks, name_mask, subsession_mask, topk_similar
-
     qnames, dnames = [r.name for r in queries], [r.name for r in db]
+    return candidates_by_name(qnames, dnames, global_descriptors, num_candidates,
+                              subsession_mask(qnames, dnames) if exclude_own_subsession else None)
+
+
+def candidates_by_name(
+    qnames: Sequence[str], dnames: Sequence[str], global_descriptors: Path | Sequence[Path],
+    num_candidates: int, invalid: InvalidFn | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Top candidate indices (Q, N) into `dnames` and their similarities (Q, N), best first.
+
+    Excluded: the query itself and the pairs flagged by `invalid` (a `retrieval` mask).
+    N = min(num_candidates, fewest valid candidates of any query). Any hloc global descriptor
+    file works (negative similarities are kept).
+    """
     _, qdesc = read_global_descriptors(global_descriptors, qnames)
     _, ddesc = read_global_descriptors(global_descriptors, dnames)
-    invalid = combine_masks(name_mask(qnames, dnames),
-                            subsession_mask(qnames, dnames) if exclude_own_subsession else None)
     sim, idx = topk_similar(torch.from_numpy(qdesc), torch.from_numpy(ddesc), num_candidates,
-                            invalid=invalid, min_score=None)
+                            invalid=combine_masks(name_mask(qnames, dnames), invalid),
+                            min_score=None)
     k = int((idx >= 0).sum(1).min()) if len(idx) else 0
     if k < 1:
         raise ValueError("Some query has no valid database candidate.")
@@ -183,6 +203,42 @@ def candidates(
         logger.warning("Only %d candidates per query are valid (asked for %d).", k,
                        num_candidates)
     return idx[:, :k].numpy().astype(np.int64), sim[:, :k].numpy().astype(np.float32)
+
+
+def label_pairs(
+    query_names: Sequence[str], db_names: Sequence[str], topk: np.ndarray,
+    similarity: np.ndarray, cameras: Mapping[str, pycolmap.Camera],
+    cam_to_world: Mapping[str, np.ndarray], features: Path, output: Path,
+    matcher: str | dict, matches: Path | None, tau2: float = TAU2, min_score: float = MIN_SCORE,
+) -> Path:
+    """Match and Sampson-score the candidates `topk` (Q, N) of the queries; writes the `.npz`
+    (layout in the module docstring) and its `-pairs.txt` / `-scores.txt` companions."""
+    output = Path(output)
+    pairs = [(q, db_names[j]) for q, row in zip(query_names, topk) for j in row]
+    stem = output.with_suffix("")
+    pairs_path = Path(f"{stem}-pairs.txt")
+    write_pairs(pairs_path, pairs)
+    if matches is None:
+        conf = matcher_confs[matcher] if isinstance(matcher, str) else matcher
+        matches = Path(f"{stem}-{conf['output']}.h5")
+    match(matcher, pairs_path, features, matches=matches)
+    scores, num_matches = score_pairs(pairs, features, matches, cameras, cam_to_world, tau2)
+    scores = scores.reshape(topk.shape).astype(np.float32)
+    labels = scores >= min_score
+    with atomic_path(output) as tmp:
+        with open(tmp, "wb") as fd:
+            np.savez(
+                fd, topk=topk, labels=labels, num_pos=labels.sum(1).astype(np.int64),
+                query_names=np.array(list(query_names)), db_names=np.array(list(db_names)),
+                scores=scores, similarity=similarity,
+            )
+    with atomic_path(Path(f"{stem}-scores.txt")) as tmp:
+        tmp.write_text("".join(f"{a} {b} {s:.2f} {m}\n" for (a, b), s, m in
+                               zip(pairs, scores.ravel(), num_matches)))
+    logger.info("%d of %d pairs relevant; %d of %d queries have a relevant candidate. -> %s",
+                int(labels.sum()), labels.size, int(labels.any(1).sum()), len(query_names),
+                output)
+    return output
 
 
 def main(
@@ -214,50 +270,203 @@ def main(
                 num_candidates, mode, len(db))
     topk, similarity = candidates(queries, db, global_descriptors, num_candidates,
                                   exclude_own_subsession=mode == "train")
-    pairs = [(q.name, db[j].name) for q, row in zip(queries, topk) for j in row]
-    stem = output.with_suffix("")
-    pairs_path = Path(f"{stem}-pairs.txt")
-    write_pairs(pairs_path, pairs)
-    if matches is None:
-        conf = matcher_confs[matcher] if isinstance(matcher, str) else matcher
-        matches = Path(f"{stem}-{conf['output']}.h5")
-    match(matcher, pairs_path, features, matches=matches)
     records = {r.name: r for r in list(queries) + list(db)}
-    scores, num_matches = score_pairs(
-        pairs, features, matches, {n: r.camera for n, r in records.items()},
-        {n: r.cam_to_world for n, r in records.items()}, tau2)
-    scores = scores.reshape(topk.shape).astype(np.float32)
-    labels = scores >= min_score
-    with atomic_path(output) as tmp:
-        with open(tmp, "wb") as fd:
-            np.savez(
-                fd, topk=topk, labels=labels, num_pos=labels.sum(1).astype(np.int64),
-                query_names=np.array([q.name for q in queries]),
-                db_names=np.array([r.name for r in db]), scores=scores, similarity=similarity,
-            )
-    with atomic_path(Path(f"{stem}-scores.txt")) as tmp:
-        tmp.write_text("".join(f"{a} {b} {s:.2f} {m}\n" for (a, b), s, m in
-                               zip(pairs, scores.ravel(), num_matches)))
-    logger.info("%d of %d pairs relevant; %d of %d queries have a relevant candidate. -> %s",
-                int(labels.sum()), labels.size, int(labels.any(1).sum()), len(queries), output)
-    return output
+    return label_pairs(
+        [q.name for q in queries], [r.name for r in db], topk, similarity,
+        {n: r.camera for n, r in records.items()}, {n: r.cam_to_world for n, r in records.items()},
+        features, output, matcher, matches, tau2, min_score)
 
 
-if __name__ == "__main__":
+# --------------------------------------------------------------------------- reference model
+
+
+def sequence_of_name(name: str) -> str:
+    """The recording an image name belongs to: its LaMAR subsession
+    (`<session>/raw_data/<subsession>`, all cameras of a rig), else its folder (hloc datasets:
+    `seq1/frame00012.png` -> `seq1`, `db/1234.jpg` -> `db`)."""
+    parts = name.split("/")
+    if len(parts) > 3 and parts[1] == "raw_data":
+        return subsession_of_name(name)
+    return "/".join(parts[:-1])
+
+
+def frame_ranks(names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Sequence id (N,) and frame rank within the sequence (N,) of image names.
+
+    The frame number is the last run of digits of the file stem (a timestamp or frame index;
+    images with the same number, e.g. the cameras of a rig, share one frame); ranks are dense
+    (0, 1, 2, ... over the distinct numbers of a sequence), so a gap in the numbering counts
+    one frame. Names without digits are frames of their own, ordered by name.
+    """
+    sequences = [sequence_of_name(n) for n in names]
+    _, seq = np.unique(np.array(sequences, dtype=str), return_inverse=True)
+    seq = seq.reshape(-1)
+    order = np.argsort(np.array(names, dtype=str), kind="stable")
+    key = np.empty(len(names), np.int64)
+    key[order] = np.arange(len(names)) - len(names)  # no digits: negative keys in name order
+    for i, n in enumerate(names):
+        digits = re.findall(r"\d+", Path(n).stem)
+        if digits:
+            key[i] = int(digits[-1][-18:])
+    rows, inverse = np.unique(np.stack([seq, key], 1), axis=0, return_inverse=True)
+    inverse = inverse.reshape(-1)
+    first = np.searchsorted(rows[:, 0], seq)  # first distinct frame of each image's sequence
+    return seq.astype(np.int64), (inverse - first).astype(np.int64)
+
+
+def neighbour_mask(query_names: Sequence[str], db_names: Sequence[str], max_frames: int
+                   ) -> InvalidFn:
+    """Mask of pairs from the same sequence at most `max_frames` frames apart
+    (`frame_ranks`): a training query must not learn from its own neighbouring frames."""
+    names = sorted(set(query_names) | set(db_names))
+    seq, rank = map(torch.from_numpy, frame_ranks(names))
+    index = {n: i for i, n in enumerate(names)}
+    q = torch.tensor([index[n] for n in query_names], dtype=torch.long)
+    d = torch.tensor([index[n] for n in db_names], dtype=torch.long)
+    q_seq, d_seq, q_rank, d_rank = seq[q], seq[d], rank[q], rank[d]
+    return lambda qi, mi: ((q_seq[qi, None] == d_seq[None, mi])
+                           & ((q_rank[qi, None] - d_rank[None, mi]).abs() <= max_frames))
+
+
+def default_matcher() -> str:
+    """LightGlue on CUDA, the ~100x faster mutual-NN matcher on CPU (logged)."""
+    name = "aliked+lightglue" if torch.cuda.is_available() else "mnn"
+    logger.info("Label matcher: %s (%s).", name, "CUDA" if name != "mnn" else "no CUDA")
+    return name
+
+
+def posed_model_images(reference_sfm: Path | pycolmap.Reconstruction
+                       ) -> tuple[list[str], dict[str, pycolmap.Camera], dict[str, np.ndarray]]:
+    """Names (sorted), cameras and camera-to-world poses of the posed images of a COLMAP
+    model (binary or text, as hloc writes `reference_sfm` / `sfm_*`)."""
+    rec = reference_sfm
+    if not isinstance(rec, pycolmap.Reconstruction):
+        if not Path(reference_sfm).is_dir():
+            raise FileNotFoundError(f"Reference model {reference_sfm} does not exist.")
+        rec = pycolmap.Reconstruction(Path(reference_sfm))
+    images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
+    if not images:
+        raise ValueError(f"The reference model {reference_sfm} has no posed image.")
+    cameras = {im.name: rec.cameras[im.camera_id] for im in images}
+    poses = {im.name: invert_pose(np.vstack([im.cam_from_world().matrix(), [0, 0, 0, 1]]))
+             for im in images}
+    return [im.name for im in images], cameras, poses
+
+
+def main_from_model(
+    reference_sfm: Path | pycolmap.Reconstruction,
+    global_descriptors: Path | Sequence[Path],
+    features: Path,
+    output: Path,
+    num_candidates: int = 100,
+    max_queries: int | None = None,
+    matcher: str | dict | None = None,
+    matches: Path | None = None,
+    seed: int = 0,
+    exclude_frames: int = EXCLUDE_FRAMES,
+    tau2: float = TAU2,
+    min_score: float = MIN_SCORE,
+) -> Path:
+    """Database-database labels from an hloc reference model (no Capture): every posed image
+    is a training query against the model's other images, minus its neighbouring frames
+    (`neighbour_mask`, `exclude_frames`); writes `output` in the layout of `main`."""
+    names, cameras, poses = posed_model_images(reference_sfm)
+    queries = names
+    if max_queries is not None and max_queries < len(names):
+        keep = np.sort(np.random.default_rng(seed).choice(len(names), max_queries, replace=False))
+        queries = [names[i] for i in keep]
+    logger.info("Labelling %d model images x %d candidates (%d database images, neighbouring "
+                "frames within %d excluded).", len(queries), num_candidates, len(names),
+                exclude_frames)
+    topk, similarity = candidates_by_name(queries, names, global_descriptors, num_candidates,
+                                          neighbour_mask(queries, names, exclude_frames))
+    return label_pairs(queries, names, topk, similarity, cameras, poses, features, output,
+                       matcher or default_matcher(), matches, tau2, min_score)
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description="Sampson-score relevance labels (.npz).")
-    parser.add_argument("--scene", type=Path, required=True, help="folder holding sessions/")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--scene", type=Path, help="LaMAR scene (folder holding sessions/)")
+    source.add_argument("--reference_sfm", type=Path,
+                        help="COLMAP model (hloc's reference_sfm / sfm_*): db-db labels")
     parser.add_argument("--global_descriptors", type=Path, nargs="+", required=True)
     parser.add_argument("--features", type=Path, required=True)
     parser.add_argument("--output", type=Path, required=True)
-    parser.add_argument("--mode", choices=["train", "val"], default="train")
+    parser.add_argument("--mode", choices=["train", "val"], default="train",
+                        help="--scene only: map (train) or query_val (val) queries")
     parser.add_argument("--num_candidates", type=int, default=100)
     parser.add_argument("--max_queries", type=int)
-    parser.add_argument("--matcher", default="aliked+lightglue", choices=sorted(matcher_confs))
-    parser.add_argument("--matches", type=Path)
+    parser.add_argument("--matcher", choices=sorted(matcher_confs),
+                        help="--scene: aliked+lightglue; --reference_sfm: LightGlue on CUDA, "
+                             "else mnn")
+    parser.add_argument("--matches", type=Path, help="existing matches of the labelled pairs")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--exclude_frames", type=int, default=EXCLUDE_FRAMES,
+                        help="--reference_sfm: skip candidates of the same sequence within "
+                             "this many frames of the query")
     parser.add_argument("--map_session", default="map")
     parser.add_argument("--query_sessions", nargs="+", default=list(VAL_SESSIONS))
-    args = parser.parse_args()
-    main(args.scene, args.global_descriptors, args.features, args.output, args.mode,
-         args.num_candidates, args.max_queries, args.matcher, args.matches, args.seed,
-         args.map_session, args.query_sessions)
+    args = parser.parse_args(argv)
+    if args.reference_sfm is not None and args.mode != "train":
+        parser.error("--mode val needs --scene (query_val sessions with ground truth)")
+    return args
+
+
+def cli(argv: Sequence[str] | None = None) -> Path:
+    """Entry point of `python -m gcsa_hloc.ground_truth`; bad input exits with one line."""
+    args = parse_args(argv)
+    try:
+        if args.reference_sfm is not None:
+            return main_from_model(args.reference_sfm, args.global_descriptors, args.features,
+                                   args.output, args.num_candidates, args.max_queries,
+                                   args.matcher, args.matches, args.seed, args.exclude_frames)
+        return main(args.scene, args.global_descriptors, args.features, args.output, args.mode,
+                    args.num_candidates, args.max_queries, args.matcher or "aliked+lightglue",
+                    args.matches, args.seed, args.map_session, args.query_sessions)
+    except (ValueError, KeyError, FileNotFoundError) as err:  # FormatError is a ValueError
+        raise SystemExit(f"error: {err.args[0] if err.args else err}") from err
+
+
+def split_labels(labels: Path, fit: Path, select: Path, select_fraction: float, seed: int
+                 ) -> tuple[Path, Path]:
+    """Split a labels .npz by query into a training part and a model-selection part
+    (`select_fraction` of the queries, drawn with `seed`)."""
+    with np.load(labels) as data:
+        arrays = {k: data[k] for k in data.files}
+    num = len(arrays["query_names"])
+    chosen = np.zeros(num, bool)
+    count = max(1, int(round(select_fraction * num)))
+    chosen[np.random.default_rng(seed).choice(num, count, replace=False)] = True
+    for path, rows in ((fit, ~chosen), (select, chosen)):
+        part = {k: (v[rows] if k != "db_names" and len(v) == num else v) for k, v in arrays.items()}
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fd:
+                np.savez(fd, **part)
+    return fit, select
+
+
+def oracle_pairs(path: Path, labels: Mapping[str, np.ndarray], poses: Mapping[str, np.ndarray],
+                 num: int) -> Path:
+    """Pairs of each labelled query with its best candidates under the true poses.
+
+    Candidates must overlap the query's field of view (LaMAR positional rule: 10 m sectors,
+    |dz| <= 3 m), then rank by ground-truth Sampson score: what a perfect retrieval would give,
+    so localizing with these pairs tests the localization alone. The view test matters where
+    identical rooms repeat on other floors, whose matches can reach the Sampson threshold by
+    chance.
+    """
+    db, topk = labels["db_names"], labels["topk"]
+    q_pose = torch.from_numpy(np.stack([poses[str(q)] for q in labels["query_names"]]))
+    db_pose = torch.from_numpy(np.stack([poses[str(n)] for n in db]))[topk]
+    overlap = fov_overlap(q_pose[:, None].expand_as(db_pose), db_pose).numpy()
+    score = np.where(overlap > 0, labels["scores"], -np.inf)
+    order = np.argsort(-score, axis=1, kind="stable")[:, :num]
+    rows, cols = np.nonzero(np.isfinite(np.take_along_axis(score, order, 1)))
+    queries = labels["query_names"].astype(str)
+    write_pairs(path, zip(queries[rows], db[topk[rows, order[rows, cols]]].astype(str)))
+    return path
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,14 +1,21 @@
 """Readers and writers for hloc's file formats (global/local features, matches, pairs).
 
 The layouts follow hloc 1.5 exactly (see shared/spec/hloc-interface.md), so files written here
-are read by hloc's own utilities and the other way round. Every writer goes through
-`atomic_path`, so an interrupted step never leaves a half-written file behind.
+are read by hloc's own utilities and the other way round. Text files, npz and models are
+written through `atomic_path` (a temporary renamed on success), so an interrupted step never
+leaves a half-written file behind; h5 files are appended in place by `H5Appender` (locked,
+resumable, item by item) and read under a shared `locked`, so concurrent runs that share an
+output folder neither lose items nor read a file in the middle of an append.
 """
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import os
-import tempfile
+import secrets
+import shutil
+import socket
+import time
 from pathlib import Path
 from typing import Iterable, Iterator, Sequence
 
@@ -20,62 +27,125 @@ class FormatError(ValueError):
     """An input file does not follow the expected format; the message names file and line."""
 
 
+TMP_SUFFIX = ".tmp"
+LOCK_SUFFIX = ".lock"
+
+
+def temporary_path(path: Path) -> Path:
+    """A hidden temporary beside `path` that names its writer (host and pid), so that
+    `clean_temporaries` can tell a live writer's file from a dead one's."""
+    tag = f"{socket.gethostname()}.{os.getpid()}.{secrets.token_hex(4)}"
+    return path.with_name(f".{path.name}.{tag}{TMP_SUFFIX}")
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
 @contextlib.contextmanager
-def atomic_path(path: Path | str, copy_existing: bool = False) -> Iterator[Path]:
+def atomic_path(path: Path | str) -> Iterator[Path]:
     """Yield a temporary path beside `path` and rename it onto `path` only on success.
 
-    With `copy_existing`, the temporary file starts as a copy of an existing `path`, so that
-    appending writers (h5 files that skip what they already hold) stay atomic too.
+    The temporary is not created here: the writer creates it (a file or a folder), so it gets
+    the umask's permissions as any file would. A folder replaces an existing folder at `path`.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp)
+    tmp = temporary_path(path)
     try:
-        if copy_existing and path.exists():
-            tmp.write_bytes(path.read_bytes())
-        else:
-            tmp.unlink()
         yield tmp
+        if tmp.is_dir() and path.is_dir():
+            _remove(path)
         os.replace(tmp, path)
     finally:
-        if tmp.exists():
-            tmp.unlink()
+        _remove(tmp)
+
+
+def _writer_alive(host: str, pid: int) -> bool:
+    """Whether the writer of a temporary may still run (always True for another host)."""
+    if host != socket.gethostname():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def clean_temporaries(folder: Path | str) -> int:
+    """Remove the temporaries of `atomic_path` in `folder` whose writer is gone (a killed
+    run); returns how many. Those of live writers, and of other hosts, are left alone."""
+    folder, removed = Path(folder), 0
+    if not folder.is_dir():
+        return 0
+    for tmp in folder.glob(f".*{TMP_SUFFIX}"):
+        parts = tmp.name[: -len(TMP_SUFFIX)].rsplit(".", 3)
+        if len(parts) != 4 or not parts[2].isdigit():
+            continue
+        if not _writer_alive(parts[1], int(parts[2])):
+            _remove(tmp)
+            removed += 1
+    return removed
+
+
+@contextlib.contextmanager
+def locked(path: Path | str, shared: bool = False) -> Iterator[None]:
+    """Hold an advisory lock on `path` (a hidden `.<name>.lock` beside it): exclusive for
+    writers, shared for readers, so that readers never see a file half-appended."""
+    path = Path(path)
+    lock = path.with_name(f".{path.name}{LOCK_SUFFIX}")
+    if not shared:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+    except OSError:
+        if not shared:
+            raise
+        yield  # a folder we cannot write to (read-only, not ours) has no writers to wait for
+        return
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH if shared else fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)  # releases the lock
 
 
 def list_h5_names(path: Path | str) -> list[str]:
-    """Names of all groups that hold a dataset (hloc's list_h5_names), sorted."""
-    names = set()
+    """Names of all groups that hold a dataset (hloc's list_h5_names), sorted.
 
-    def visit(name, obj):
-        if isinstance(obj, h5py.Dataset):
-            names.add(name.rpartition("/")[0])
-
-    with h5py.File(str(path), "r", libver="latest") as fd:
-        fd.visititems(visit)
-    return sorted(names)
+    The same walk as hloc's `visititems` (HDF5's object visit), but typed by HDF5's object
+    info instead of opening a Python object per entry: 3-4x faster on 50k-image files.
+    """
+    with opened_h5(path) as fd:
+        return sorted(h5_items(fd))
 
 
 def read_global_descriptors(
     paths: Path | str | Sequence[Path | str],
     names: Sequence[str] | None = None,
     key: str = "global_descriptor",
+    listed: dict[Path, Sequence[str]] | None = None,
 ) -> tuple[list[str], np.ndarray]:
     """Read (names, float32 (N, D)) from one or several hloc global-feature files.
 
     As in hloc, a name present in several files is taken from the last one. With `names`, a
-    missing name raises a KeyError that names it and the files searched.
+    missing name raises a KeyError that names it and the files searched. `listed` maps a path
+    to its `list_h5_names`, so that a caller who listed a file already does not list it again.
     """
     if isinstance(paths, (str, Path)):
         paths = [paths]
     paths = [Path(p) for p in paths]
+    listed = listed or {}
     name2file: dict[str, Path] = {}
     for p in paths:
         if not p.exists():
             raise FileNotFoundError(f"Global descriptor file {p} does not exist.")
-        for n in list_h5_names(p):
-            name2file[n] = p
+        name2file.update(dict.fromkeys(listed[p] if p in listed else list_h5_names(p), p))
     if names is None:
         names = sorted(name2file)
     missing = [n for n in names if n not in name2file]
@@ -84,21 +154,26 @@ def read_global_descriptors(
             f"{len(missing)} image(s) missing from {', '.join(map(str, paths))}, "
             f"e.g. {missing[:3]}"
         )
-    handles = {p: h5py.File(str(p), "r", libver="latest") for p in paths}
-    try:
-        desc = [np.asarray(handles[name2file[n]][n][key], dtype=np.float32) for n in names]
-    finally:
-        for h in handles.values():
-            h.close()
-    if not desc:
+    if len(names) == 0:
         return list(names), np.zeros((0, 0), np.float32)
-    dims = {d.shape for d in desc}
-    if len(dims) != 1 or len(next(iter(dims))) != 1:
+    with contextlib.ExitStack() as stack:  # low-level reads: no Python object per group
+        fids = {p: stack.enter_context(opened_h5(p)).id
+                for p in dict.fromkeys(name2file[n] for n in names)}
+        shape = h5py.h5d.open(fids[name2file[names[0]]], f"{names[0]}/{key}".encode()).shape
+        desc = np.empty((len(names), *shape), np.float32)
+        other_shapes = set()
+        for i, n in enumerate(names):
+            dset = h5py.h5d.open(fids[name2file[n]], f"{n}/{key}".encode())
+            if dset.shape != shape:
+                other_shapes.add(dset.shape)
+            elif not other_shapes and len(shape) == 1:
+                dset.read(h5py.h5s.ALL, h5py.h5s.ALL, desc[i])
+    if other_shapes or len(shape) != 1:
         raise FormatError(
             f"Global descriptors in {', '.join(map(str, paths))} must all be 1-D of one size, "
-            f"found shapes {sorted(dims)}."
+            f"found shapes {sorted(other_shapes | {shape})}."
         )
-    return list(names), np.stack(desc)
+    return list(names), desc
 
 
 def write_global_descriptors(
@@ -110,25 +185,22 @@ def write_global_descriptors(
 ) -> None:
     """Write hloc's global-feats layout: one group per name with `global_descriptor` (D,).
 
-    Existing names in `path` are replaced, others kept; the write is atomic.
+    Existing names in `path` are replaced, others kept (an in-place `H5Appender`).
     """
     descriptors = np.asarray(descriptors, np.float16 if as_half else np.float32)
-    with atomic_path(path, copy_existing=True) as tmp:
-        with h5py.File(str(tmp), "a", libver="latest") as fd:
-            for i, name in enumerate(names):
-                if name in fd:
-                    del fd[name]
-                grp = fd.create_group(name)
-                grp.create_dataset("global_descriptor", data=descriptors[i])
-                if image_sizes is not None:
-                    grp.create_dataset("image_size", data=np.asarray(image_sizes[i], np.int64))
+    with H5Appender(path, ("global_descriptor",), overwrite=True) as output:
+        for i, name in enumerate(names):
+            datasets = {"global_descriptor": descriptors[i]}
+            if image_sizes is not None:
+                datasets["image_size"] = np.asarray(image_sizes[i], np.int64)
+            output.add(name, datasets)
 
 
 def read_keypoints(
     path: Path | str, name: str, return_uncertainty: bool = False
 ) -> np.ndarray | tuple[np.ndarray, float | None]:
     """Keypoints (N, 2) of image `name` in hloc's pixel convention (top-left centre at 0)."""
-    with h5py.File(str(path), "r", libver="latest") as fd:
+    with opened_h5(path) as fd:
         if name not in fd:
             raise KeyError(f"Image {name} is not in the features file {path}.")
         dset = fd[name]["keypoints"]
@@ -141,7 +213,7 @@ def read_keypoints(
 
 def read_local_features(path: Path | str, name: str) -> dict[str, np.ndarray]:
     """All datasets of image `name` in an hloc features file, descriptors as stored (D, N)."""
-    with h5py.File(str(path), "r", libver="latest") as fd:
+    with opened_h5(path) as fd:
         if name not in fd:
             raise KeyError(f"Image {name} is not in the features file {path}.")
         return {k: v.__array__() for k, v in fd[name].items()}
@@ -182,11 +254,12 @@ def output_path(path: Path | str | None, export_dir: Path | str | None, conf: di
 
 @contextlib.contextmanager
 def opened_h5(h5: Path | str | h5py.File) -> Iterator[h5py.File]:
-    """An HDF5 file for reading: `h5` itself if already open (left open), else opened here."""
+    """An HDF5 file for reading: `h5` itself if already open (left open), else opened here
+    under a shared `locked`, so that no appender writes to it meanwhile."""
     if isinstance(h5, h5py.File):
         yield h5
     else:
-        with h5py.File(str(h5), "r", libver="latest") as fd:
+        with locked(h5, shared=True), h5py.File(str(h5), "r", libver="latest") as fd:
             yield fd
 
 
@@ -230,14 +303,32 @@ def pairs_to_retrieval(pairs: Iterable[tuple[str, str]]) -> dict[str, list[str]]
 
 
 def write_pairs(path: Path | str, pairs: Iterable[tuple[str, str]]) -> None:
-    """Write an hloc pairs file atomically, one `name0 name1` per line."""
-    lines = []
-    for a, b in pairs:
-        if any(c.isspace() for c in a + b):
-            raise FormatError(f"Image names in pairs files cannot contain spaces: {a!r} {b!r}")
-        lines.append(f"{a} {b}")
+    """Write an hloc pairs file atomically, one `name0 name1` per line.
+
+    Names are checked in one pass over the text (its tokens must be the names); only a bad
+    file is searched pair by pair, to name the offending pair.
+    """
+    pairs = list(pairs)
+    text = "".join([f"{a} {b}\n" for a, b in pairs])
+    if text.split() != [name for pair in pairs for name in pair]:
+        a, b = next((a, b) for a, b in pairs if f"{a} {b}".split() != [a, b])
+        raise FormatError(
+            f"Image names in pairs files must be non-empty strings without spaces: {a!r} {b!r}"
+        )
     with atomic_path(path) as tmp:
-        tmp.write_text("\n".join(lines) + ("\n" if lines else ""))
+        tmp.write_text(text)
+
+
+def write_top_pairs(pairs: Path | str, ks: Iterable[int]) -> dict[int, Path]:
+    """Beside a ranked pairs file, `<stem>-top<k>.txt` with the first k pairs of every query,
+    for every k (the pairs that localization with the top k reads)."""
+    pairs = Path(pairs)
+    retrieval = pairs_to_retrieval(read_pairs(pairs))
+    out = {}
+    for k in sorted(set(ks)):
+        out[k] = pairs.with_name(f"{pairs.stem}-top{k}.txt")
+        write_pairs(out[k], [(q, r) for q, ranked in retrieval.items() for r in ranked[:k]])
+    return out
 
 
 def read_image_list(path: Path | str) -> list[str]:
@@ -249,3 +340,78 @@ def read_image_list(path: Path | str) -> list[str]:
             if line and not line.startswith("#"):
                 names.append(line.split()[0])
     return names
+
+
+def h5_items(fd: h5py.File) -> dict[str, set[str]]:
+    """{group name: names of its datasets} for every group that holds a dataset, in one pass
+    over the file (HDF5's own visit, no Python object per entry)."""
+    items: dict[str, set[str]] = {}
+
+    def visit(name: bytes, info) -> None:
+        if info.type == h5py.h5o.TYPE_DATASET:
+            group, _, key = name.decode().rpartition("/")
+            items.setdefault(group, set()).add(key)
+
+    h5py.h5o.visit(fd.id, visit, info=True)
+    return items
+
+
+class H5Appender:
+    """Append items (one group per name, hloc's layout) to an h5 file in place.
+
+    Resumable and safe for concurrent writers: items are buffered and written in batches, each
+    under an exclusive `locked` with the file opened and closed around it, so a kill between
+    batches leaves a readable file holding every finished batch. New files are created in
+    HDF5's default format, whose superblock keeps no open-for-write flag (libver "latest"
+    leaves a killed file unreadable). An item is complete once all its `required` datasets
+    exist: `done` holds the complete items found at the start (one pass over the names);
+    incomplete ones (a write cut short) are redone, and an item that a concurrent writer wrote
+    meanwhile is not written twice.
+    """
+
+    def __init__(self, path: Path | str, required: Sequence[str], batch_size: int = 256,
+                 max_seconds: float = 30.0, overwrite: bool = False):
+        self.path, self.required = Path(path), set(required)
+        self.batch_size, self.max_seconds, self.overwrite = batch_size, max_seconds, overwrite
+        self.buffer: list[tuple[str, dict[str, np.ndarray], dict[str, dict]]] = []
+        self.done: set[str] = set()
+        self.written = 0
+        self._last_flush = time.monotonic()
+
+    def __enter__(self) -> H5Appender:
+        if self.path.exists() and not self.overwrite:
+            with locked(self.path, shared=True), h5py.File(str(self.path), "r") as fd:
+                self.done = {n for n, keys in h5_items(fd).items() if self.required <= keys}
+        return self
+
+    def __exit__(self, exc_type, *args) -> None:
+        self.flush()  # keep what was computed, also when interrupted
+
+    def add(self, name: str, datasets: dict[str, np.ndarray],
+            attrs: dict[str, dict] | None = None) -> None:
+        """Queue an item; `attrs` maps a dataset key to its attributes."""
+        self.buffer.append((name, datasets, attrs or {}))
+        if (len(self.buffer) >= self.batch_size
+                or time.monotonic() - self._last_flush > self.max_seconds):
+            self.flush()
+
+    def flush(self) -> None:
+        """Write the queued items (under the lock, file closed afterwards)."""
+        if not self.buffer:
+            return
+        with locked(self.path), h5py.File(str(self.path), "a") as fd:
+            for name, datasets, attrs in self.buffer:
+                if name in fd:
+                    group = fd[name]
+                    complete = isinstance(group, h5py.Group) and self.required <= set(group)
+                    if complete and not self.overwrite:
+                        continue  # written by a concurrent writer
+                    del fd[name]
+                group = fd.create_group(name)
+                for key, value in datasets.items():
+                    dset = group.create_dataset(key, data=value)
+                    for k, v in attrs.get(key, {}).items():
+                        dset.attrs[k] = v
+                self.written += 1
+        self.buffer.clear()
+        self._last_flush = time.monotonic()

@@ -20,9 +20,6 @@
 from __future__ import annotations
 
 import argparse
-import os
-import shutil
-import tempfile
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -83,7 +80,13 @@ def read_queries_with_intrinsics(path: Path) -> list[Query]:
     return out
 
 
-def _load_reference(reference: pycolmap.Reconstruction | Path) -> pycolmap.Reconstruction:
+def quiet_colmap() -> None:
+    """Silence COLMAP's per-image INFO lines, which drown the progress bars."""
+    pycolmap.logging.minloglevel = 1
+
+
+def load_model(reference: pycolmap.Reconstruction | Path) -> pycolmap.Reconstruction:
+    """A COLMAP model: `reference` itself, or read from its folder."""
     if isinstance(reference, pycolmap.Reconstruction):
         return reference
     if not Path(reference).is_dir():
@@ -143,7 +146,7 @@ def triangulate(
     an inlier if its Sampson error is below `max_error` x the larger keypoint uncertainty of
     the pair. `options` override fields of pycolmap.IncrementalPipelineOptions.
     """
-    rec = _load_reference(reference)
+    rec = load_model(reference)
     sfm_dir = Path(sfm_dir)
     images = {im.name: im for im in rec.images.values()}
     pair_list = unique_pairs(read_pairs(pairs))
@@ -167,19 +170,12 @@ def triangulate(
     opts.triangulation.ignore_two_view_tracks = False
     for key, value in (options or {}).items():
         setattr(opts, key, value)
-    sfm_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{sfm_dir.name}.", dir=sfm_dir.parent))
-    try:
+    with atomic_path(sfm_dir) as tmp:
+        tmp.mkdir()
         _write_database(tmp / "database.db", rec, keypoints, pair_list, owner, idx0, idx1,
                         inliers)
         result = pycolmap.triangulate_points(pycolmap.Reconstruction(rec), tmp / "database.db",
                                              Path(image_dir), tmp, options=opts)
-        if sfm_dir.exists():
-            shutil.rmtree(sfm_dir)
-        os.replace(tmp, sfm_dir)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
     logger.info("Triangulated %d points in %s.", result.num_points3D(), sfm_dir)
     return result
 
@@ -375,6 +371,19 @@ def write_lamar_poses(path: Path, poses: Mapping[tuple[int, str], np.ndarray]) -
         tmp.write_text("\n".join(lines) + "\n")
 
 
+def write_session_poses(prefix: Path, results: Mapping[str, dict], queries: Sequence[Query]
+                        ) -> list[Path]:
+    """LaMAR poses files `<prefix>_<session>.txt`, one per query session (the first part of
+    the query names), as LaMAR's submissions are split."""
+    sessions = sorted({q.name.split("/", 1)[0] for q in queries})
+    paths = []
+    for sid in sessions:
+        mine = [q for q in queries if q.name.startswith(sid + "/")]
+        paths.append(prefix.with_name(f"{prefix.name}_{sid}.txt"))
+        write_lamar_poses(paths[-1], lamar_poses(results, mine))
+    return paths
+
+
 def main(
     reference_sfm: Path | pycolmap.Reconstruction,
     queries: Path | Sequence[Query],
@@ -392,7 +401,7 @@ def main(
     `queries` is an hloc query list with intrinsics or `Query` objects (e.g.
     `queries_from_capture`); `retrieval` an hloc pairs file (query, map image).
     """
-    rec = _load_reference(reference_sfm)
+    rec = load_model(reference_sfm)
     if isinstance(queries, (str, Path)):
         queries = read_queries_with_intrinsics(Path(queries))
     retrieval_dict = pairs_to_retrieval(read_pairs(retrieval))

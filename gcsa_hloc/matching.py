@@ -17,19 +17,19 @@ Where hloc is importable, its matcher confs (e.g. `superglue`) are delegated to 
 from __future__ import annotations
 
 import argparse
+import contextlib
 from collections import OrderedDict
 from pathlib import Path
 from typing import Iterator, Sequence
 
-import h5py
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from . import logger
 from .features import device, hloc_module, lightglue_module, read_features
-from .io import (FormatError, atomic_path, find_pair, list_h5_names, names_to_pair, read_matches,
-                 read_pairs)
+from .io import (FormatError, H5Appender, list_h5_names, names_to_pair, names_to_pair_old,
+                 opened_h5, read_matches, read_pairs)
 
 confs = {
     "aliked+lightglue": {
@@ -58,6 +58,7 @@ confs = {
     },
 }
 DEFAULT_CONF = "aliked+lightglue"
+REQUIRED = ("matches0", "matching_scores0")  # datasets of a complete item
 MATCHERS = ("lightglue", "mnn")
 
 
@@ -66,13 +67,13 @@ class FeatureCache:
 
     def __init__(self, paths: Sequence[Path], maxsize: int = 2048):
         self.paths = [Path(p) for p in paths]
-        self.files = [h5py.File(str(p), "r", libver="latest") for p in self.paths]
+        self._stack = contextlib.ExitStack()
+        self.files = [self._stack.enter_context(opened_h5(p)) for p in self.paths]
         self.maxsize = maxsize
         self.cache: OrderedDict[tuple[int, str], dict[str, torch.Tensor]] = OrderedDict()
 
     def close(self) -> None:
-        for f in self.files:
-            f.close()
+        self._stack.close()
 
     def __enter__(self) -> FeatureCache:
         return self
@@ -109,20 +110,12 @@ def unique_pairs(pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
     return out
 
 
-def pending_pairs(pairs: Sequence[tuple[str, str]], matches: Path | None, overwrite: bool
-                  ) -> list[tuple[str, str]]:
-    """Unique unordered pairs (first orientation kept) not yet in `matches`."""
-    out = unique_pairs(pairs)
-    if matches is None or not Path(matches).exists() or overwrite:
-        return out
-    with h5py.File(str(matches), "r", libver="latest") as fd:
-        todo = []
-        for a, b in out:
-            try:
-                find_pair(fd, a, b)
-            except KeyError:
-                todo.append((a, b))
-    return todo
+def pending_pairs(pairs: Sequence[tuple[str, str]], done: set[str]) -> list[tuple[str, str]]:
+    """Unique unordered pairs (first orientation kept) whose matches are not in `done` (the
+    complete items of a matches file) under any of hloc's keys."""
+    return [(a, b) for a, b in unique_pairs(pairs)
+            if not any(k in done for k in (names_to_pair(a, b), names_to_pair(b, a),
+                                           names_to_pair_old(a, b), names_to_pair_old(b, a)))]
 
 
 def check_names(pairs: Sequence[tuple[str, str]], features: Path, features_ref: Path) -> None:
@@ -280,23 +273,19 @@ def main(
             raise FileNotFoundError(f"Features file {p} does not exist.")
     all_pairs = read_pairs(pairs)
     check_names(all_pairs, features, features_ref)
-    todo = pending_pairs(all_pairs, matches, overwrite)
-    if not todo:
-        logger.info("All %d pairs already in %s.", len(all_pairs), matches)
-        return matches
-    logger.info("Matching %d pairs with %s into %s.", len(todo), conf["model"]["name"], matches)
-    todo.sort()
-    paths = [features] if features_ref == features else [features, features_ref]
-    with FeatureCache(paths) as cache, atomic_path(matches, copy_existing=True) as tmp:
-        with h5py.File(str(tmp), "a", libver="latest") as fd:
+    with H5Appender(matches, REQUIRED, overwrite=overwrite) as output:
+        todo = pending_pairs(all_pairs, output.done)
+        if not todo:
+            logger.info("All %d pairs already in %s.", len(all_pairs), matches)
+            return matches
+        logger.info("Matching %d pairs with %s into %s.", len(todo), conf["model"]["name"],
+                    matches)
+        todo.sort()
+        paths = [features] if features_ref == features else [features, features_ref]
+        with FeatureCache(paths) as cache:
             for a, b, m0, s0 in _iter_matches(conf, todo, cache, len(paths) - 1):
-                key = names_to_pair(a, b)
-                for k in (key, names_to_pair(b, a)):
-                    if k in fd:
-                        del fd[k]
-                grp = fd.create_group(key)
-                grp.create_dataset("matches0", data=m0.astype(np.int16))
-                grp.create_dataset("matching_scores0", data=s0.astype(np.float16))
+                output.add(names_to_pair(a, b), {"matches0": m0.astype(np.int16),
+                                                 "matching_scores0": s0.astype(np.float16)})
     logger.info("Finished matching into %s.", matches)
     return matches
 
@@ -309,7 +298,7 @@ def read_matches_flat(matches: Path, pairs: Sequence[tuple[str, str]], min_score
     Reads every pair from one open file; KeyError naming a pair that is missing.
     """
     owner, idx0, idx1, scores = [], [], [], []
-    with h5py.File(str(matches), "r", libver="latest") as fd:
+    with opened_h5(matches) as fd:
         for i, (a, b) in enumerate(pairs):
             m, s = read_matches(fd, a, b)
             if min_score is not None:

@@ -47,17 +47,23 @@ def _as_paths(paths: Path | str | Sequence[Path | str]) -> list[Path]:
     return [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
 
 
-def _db_names(db_model, db_prefix, db_list, db_paths: list[Path]) -> list[str]:
+def _listed(path: Path, listed: dict[Path, list[str]]) -> list[str]:
+    """`list_h5_names` of a descriptor file, listed once per call and kept in `listed`."""
+    if path not in listed:
+        if not path.exists():
+            raise FileNotFoundError(f"Global descriptor file {path} does not exist.")
+        listed[path] = list_h5_names(path)
+    return listed[path]
+
+
+def _db_names(db_model, db_prefix, db_list, db_paths: list[Path], listed: dict[Path, list[str]]
+              ) -> list[str]:
     """Database names: all images of a COLMAP model, else hloc's parse_names over the files."""
     if db_model is not None:
         if not Path(db_model).exists():
             raise FileNotFoundError(f"COLMAP model {db_model} does not exist.")
         return [image.name for image in pycolmap.Reconstruction(str(db_model)).images.values()]
-    available: list[str] = []
-    for p in db_paths:
-        if not p.exists():
-            raise FileNotFoundError(f"Global descriptor file {p} does not exist.")
-        available += list_h5_names(p)
+    available = [n for p in db_paths for n in _listed(p, listed)]
     return parse_names(db_prefix, db_list, list(dict.fromkeys(available)))
 
 
@@ -120,12 +126,13 @@ def main(
         raise FileNotFoundError(f"Global descriptor file {descriptors} does not exist.")
     model = get_reranker(reranker, conf["reranker"], checkpoint)
 
-    db_names = sorted(set(_db_names(db_model, db_prefix, db_list, db_paths)))
-    query_names = sorted(set(parse_names(query_prefix, query_list, list_h5_names(descriptors))))
+    listed: dict[Path, list[str]] = {}  # each file's names, listed once
+    db_names = sorted(set(_db_names(db_model, db_prefix, db_list, db_paths, listed)))
+    query_names = sorted(set(parse_names(query_prefix, query_list, _listed(descriptors, listed))))
     if not db_names:
         raise ValueError(f"The database is empty: no image selected from {[str(p) for p in db_paths]}.")
-    _, db_desc = read_global_descriptors(db_paths, db_names)
-    _, q_desc = read_global_descriptors(descriptors, query_names)
+    _, db_desc = read_global_descriptors(db_paths, db_names, listed=listed)
+    _, q_desc = read_global_descriptors(descriptors, query_names, listed=listed)
     check_descriptors(db_names, db_desc, "database")
     check_descriptors(query_names, q_desc, "query")
     if len(query_names) and q_desc.shape[1] != db_desc.shape[1]:

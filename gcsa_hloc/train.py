@@ -12,8 +12,10 @@ validation mAP@10 kept as `best.pt`. Output folder:
     <output>/stage1/epoch_001.pt ... best.pt last.pt   (W only: a zero-layer GCSA)
     <output>/stage2/epoch_001.pt ... best.pt last.pt
     <output>/gcsa.pt                                    (= stage2/best.pt; csa.pt for CSA)
-`last.pt` also holds the optimizer and scheduler states and the history: a rerun with the same
-conf resumes after the last finished epoch. Every epoch reseeds torch from (seed, stage, epoch,
+`last.pt` also holds the optimizer and scheduler states and the history. Every checkpoint
+records the identity (content digests) of the labels, descriptors and side info it was trained
+on: a rerun with the same conf and data resumes after the last finished epoch, one with other
+conf or data trains anew (`--resume` makes that an error). Every epoch reseeds torch from (seed, stage, epoch,
 rank) and the sampler shuffles from (seed, epoch), so a resumed run ends in the same state as
 an uninterrupted one without storing RNG states.
 
@@ -49,6 +51,7 @@ from .evaluate import Split, Table, load_table, retrieval_metrics
 from .io import atomic_path
 from .loss import CSALoss, ap_loss
 from .model import GCSA, read_checkpoint, save_checkpoint
+from .steps import DigestCache
 
 _PAPER = dict(
     affinities=["positional-db", "radio"],
@@ -212,6 +215,27 @@ def _check_descriptor_conf(ckpt: dict, path: Path, descriptor_conf: dict) -> Non
         )
 
 
+def data_identity(train: Path, val: Sequence[Path], global_descriptors: Sequence[Path],
+                  side_info: Path | None, cache: Path) -> dict:
+    """Content digests of the files a training reads (cached in `cache` by file stat), so a
+    checkpoint knows its data and other data means another training."""
+    for path in (train, *val, *global_descriptors, *([side_info] if side_info else [])):
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"Training input {path} does not exist.")
+    digests = DigestCache(cache)
+    identity = {"train": digests.digest(train), "val": [digests.digest(v) for v in val],
+                "global_descriptors": [digests.digest(g) for g in global_descriptors],
+                "side_info": None if side_info is None else digests.digest(side_info)}
+    digests.save()
+    return identity
+
+
+def _difference(found: dict, expected: dict) -> str:
+    """The keys whose values differ between two signatures, for messages."""
+    keys = sorted(k for k in set(found) | set(expected) if found.get(k) != expected.get(k))
+    return "differs in " + ", ".join(keys) if keys else "no difference"
+
+
 def _copy(src: Path, dst: Path) -> None:
     with atomic_path(dst) as tmp:
         shutil.copyfile(src, tmp)
@@ -229,8 +253,10 @@ def run_stage(
     out_dir: Path,
     extra: dict,
     overwrite: bool = False,
+    resume: bool = False,
 ) -> Path:
-    """Train one stage (resuming from out_dir/last.pt); returns out_dir/best.pt."""
+    """Train one stage, resuming from out_dir/last.pt if that comes from the same conf and
+    data (else training anew; an error with `resume`); returns out_dir/best.pt."""
     model: GCSA = objective.model
     affinities = stage_conf["affinities"]
     has_pos = train.labels[:, : model.K].any(1)
@@ -248,13 +274,18 @@ def run_stage(
     signature = {"conf": conf, "stage": name, **extra}
     last, best_path = out_dir / "last.pt", out_dir / "best.pt"
     start, best, best_epoch, history = 0, -math.inf, 0, []
-    if last.exists() and not overwrite:
-        ckpt = read_checkpoint(last, d.device)
-        if ckpt.get("signature") != signature:
+    ckpt = read_checkpoint(last, d.device) if last.exists() and not overwrite else None
+    if ckpt is not None and ckpt.get("signature") != signature:
+        if resume:
             raise ValueError(
-                f"{last} comes from a run with another conf or data ({ckpt.get('signature')}); "
-                "pass --overwrite or another --output."
+                f"Cannot resume {name} from {last}: it was trained with another conf or on other "
+                f"data ({_difference(ckpt.get('signature') or {}, signature)}); drop --resume "
+                "to train anew, or pass another --output."
             )
+        logger.warning(f"{last} was trained with another conf or on other data "
+                       f"({_difference(ckpt.get('signature') or {}, signature)}): training anew.")
+        ckpt = None
+    if ckpt is not None:
         objective.load_state_dict(ckpt["objective"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
@@ -325,8 +356,14 @@ def main(
     stage1_checkpoint: Path | None = None,
     device: str | None = None,
     overwrite: bool = False,
+    resume: bool = False,
 ) -> Path:
-    """Train GCSA (stage 1 then 2) or CSA into `output`; returns the final checkpoint path."""
+    """Train GCSA (stage 1 then 2) or CSA into `output`; returns the final checkpoint path.
+
+    The checkpoints record the identity (content digests) of the labels, descriptors and side
+    information: an existing final checkpoint of the same conf and data is returned as it is,
+    an interrupted training of them is resumed, and anything else trains anew (with `resume`:
+    an error instead)."""
     conf = copy.deepcopy(conf)
     output = Path(output)
     affinities = [] if method == "csa" else list(conf["affinities"])
@@ -349,16 +386,23 @@ def main(
                 f"{s.path} has {s.candidates.shape[1]} candidates per query, the conf needs "
                 f"K = {need}: lower --K/--K1 or label more candidates."
             )
+    identity = data_identity(train, val, global_descriptors, side_info if affinities else None,
+                             output / ".digests.json")
     extra = dict(descriptor_conf=descriptor_conf, reranker=method,
-                 affinity_conf=conf["affinity_conf"] if affinities else {})
+                 affinity_conf=conf["affinity_conf"] if affinities else {}, data_identity=identity)
     if d.rank == 0:
         base = retrieval_metrics(val_split.labels.cpu(), val_split.num_pos.cpu())
         logger.info(f"{val_split.path}: val mAP@10 without re-ranking {100 * base['mAP@10']:.2f}")
     if final.exists() and not overwrite:
         ckpt = read_checkpoint(final)
-        if ckpt.get("train_conf") == conf and ckpt.get("descriptor_conf") == descriptor_conf:
-            logger.info(f"{final} exists with the same conf; nothing to do.")
+        if (ckpt.get("train_conf") == conf and ckpt.get("descriptor_conf") == descriptor_conf
+                and ckpt.get("data_identity") == identity):
+            logger.info(f"{final} exists with the same conf and data; nothing to do.")
             return final
+        if resume:
+            raise ValueError(f"Cannot resume into {output}: {final} was trained with another "
+                             "conf or on other data; drop --resume to train anew.")
+        logger.info(f"{final} was trained with another conf or on other data: training anew.")
     D = descriptor_conf["dim"]
     dims = dict(K=conf["K"], L=conf["L"], num_layers=conf["num_layers"],
                 num_heads=conf["num_heads"], attn_dropout_p=conf["attn_dropout"])
@@ -371,7 +415,7 @@ def main(
         csa = CSALoss(conf["output_dim"], conf["L"] + 1, conf["csa_temperature"], conf["csa_alpha"])
         objective = Objective(model, conf["num_bins"], conf["self_positive"], csa)
         best = run_stage("csa", objective, table, train_split, val_split, conf, stage2, d,
-                         output / "csa", dict(extra, train_conf=conf), overwrite)
+                         output / "csa", dict(extra, train_conf=conf), overwrite, resume)
     elif method == "gcsa":
         w_state, proj_dim = {}, D if conf["proj_dim"] is None else conf["proj_dim"]
         if stage1_checkpoint is None and proj_dim == D:
@@ -384,7 +428,7 @@ def main(
             stage1_checkpoint = run_stage(
                 "stage1", Objective(w, conf["num_bins"], conf["self_positive"]), table,
                 train_split, val_split, conf, stage1, d, output / "stage1",
-                dict(extra, train_conf=conf), overwrite,
+                dict(extra, train_conf=conf), overwrite, resume,
             )
         if stage1_checkpoint is not None:
             w_ckpt = read_checkpoint(stage1_checkpoint)
@@ -399,7 +443,7 @@ def main(
         best = run_stage(
             "stage2", Objective(model, conf["num_bins"], conf["self_positive"]), table,
             train_split, val_split, conf, stage2, d, output / "stage2",
-            dict(extra, train_conf=conf, stage1=str(stage1_checkpoint)), overwrite,
+            dict(extra, train_conf=conf, stage1=str(stage1_checkpoint)), overwrite, resume,
         )
     else:
         raise ValueError(f"Unknown method {method!r}: choose gcsa or csa.")
@@ -436,6 +480,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         help="reuse this W (stage-1 checkpoint) instead of training stage 1")
     parser.add_argument("--device", default=None, help="default: cuda if available, else cpu")
     parser.add_argument("--overwrite", action="store_true", help="ignore existing checkpoints")
+    parser.add_argument("--resume", action="store_true",
+                        help="only resume: fail if the output holds a training of other conf/data")
     parser.add_argument("--affinities", nargs="*", choices=AFFINITIES, default=None,
                         help="side affinities (none = visual only); default from --conf")
     parser.add_argument("--affinity_conf", type=json.loads, default=None,
@@ -466,7 +512,7 @@ def cli(argv: Sequence[str] | None = None) -> Path:
         desc_conf = json.loads(desc_conf) if is_json else {"name": desc_conf}
     return main(conf_from_args(args), args.train, args.val, args.global_descriptors, args.output,
                 args.side_info, args.method, desc_conf, args.stage1_checkpoint, args.device,
-                args.overwrite)
+                args.overwrite, args.resume)
 
 
 if __name__ == "__main__":

@@ -5,14 +5,16 @@ with a learned projection W (stage 1, then stage 2 on top of it), and CSA, all w
 training conf on the map labels of a `pipelines.lamar_localize` run, then evaluates them with
 every training-free re-ranker on the query_val labels (`gcsa_hloc.evaluate`: table, JSON, PNG).
 
-    python -m pipelines.compare_rerankers --outputs outputs/synthetic-default-seed0
+    python -m pipelines.compare_rerankers --results outputs/results/synthetic-default-seed0/results.json
 
-Inputs default to the files of that outputs folder (labels-fit/-select/-val, global
-descriptors, side information); pass them explicitly where the folder holds several runs.
+The inputs default to the step folders that run recorded in its results.json (labels-fit /
+-select of its map labels, its val labels, global descriptors and side information); the
+trained variants and the report go to `compare/` beside the results.json.
 """
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 from typing import Sequence
 
@@ -28,66 +30,80 @@ VARIANTS: dict[str, tuple[str, dict]] = {
 }
 
 
-def find_one(folder: Path, pattern: str) -> Path:
-    """The single file of `folder` matching `pattern`; ValueError if there are none or several."""
-    found = sorted(folder.glob(pattern))
-    if len(found) != 1:
-        raise ValueError(f"{folder} holds {len(found)} files {pattern} ({[p.name for p in found]}): "
-                         "pass the file explicitly.")
-    return found[0]
+def run_inputs(results: Path, outputs: Path | None = None) -> dict[str, Path]:
+    """The labels, descriptors and side info of a lamar_localize run, from its results.json
+    (step folders relative to the run's outputs root, by default three levels above it)."""
+    results = Path(results)
+    if not results.is_file():
+        raise FileNotFoundError(f"Results file {results} does not exist.")
+    try:
+        steps = json.loads(results.read_text())["steps"]
+    except (ValueError, KeyError, TypeError):
+        raise ValueError(f"{results} is not the results.json of a lamar_localize run "
+                         "(no 'steps' entry).") from None
+    missing = sorted({"labels_train", "labels_val", "global", "side_info"} - set(steps))
+    if missing:
+        raise ValueError(f"The run of {results} has no {missing} step: run it with a learned "
+                         "re-ranker (gcsa or csa) on query sessions with ground truth.")
+    root = Path(outputs) if outputs is not None else results.parents[2]
+    return {"fit": root / steps["labels_train"] / "labels-fit.npz",
+            "select": root / steps["labels_train"] / "labels-select.npz",
+            "val": root / steps["labels_val"] / "labels.npz",
+            "global_descriptors": root / steps["global"] / "global-feats.h5",
+            "side_info": root / steps["side_info"] / "side_info.h5"}
 
 
 def main(
-    outputs: Path,
-    fit: Path | None = None,
-    select: Path | None = None,
-    val: Path | None = None,
-    global_descriptors: Path | None = None,
-    side_info: Path | None = None,
+    results: Path,
+    outputs: Path | None = None,
     train_conf: str = "cpu",
     variants: Sequence[str] | None = None,
+    **inputs: Path | None,
 ) -> dict:
-    """Train the variants (cached in outputs/compare/) and return evaluate.main's report."""
-    outputs = Path(outputs)
-    fit = fit or find_one(outputs, "labels-fit-*.npz")
-    select = select or find_one(outputs, "labels-select-*.npz")
-    val = val or find_one(outputs, "labels-val-*.npz")
-    global_descriptors = global_descriptors or find_one(outputs, "global-*.h5")
-    side_info = side_info or find_one(outputs, "side-info-*.h5")
+    """Train the variants (cached in compare/ beside `results`) and return evaluate.main's
+    report; `inputs` (fit, select, val, global_descriptors, side_info) override the run's."""
+    found = run_inputs(results, outputs)
+    found.update({k: Path(v) for k, v in inputs.items() if v is not None})
+    fit, select, val = found["fit"], found["select"], found["val"]
+    global_descriptors, side_info = found["global_descriptors"], found["side_info"]
     fitted = train.fit_to_labels(train.CONFS[train_conf], fit)
     unknown = sorted(set(variants or ()) - set(VARIANTS))
     if unknown:
         raise ValueError(f"Unknown variants {unknown}; choose from {sorted(VARIANTS)}.")
+    compare = Path(results).parent / "compare"
     checkpoints = {}
     for label in variants or VARIANTS:
         method, overrides = VARIANTS[label]
         conf = {**fitted, **overrides}
-        out = outputs / "compare" / f"{train_conf}-{label.replace(' ', '_').replace('+', 'p')}"
+        out = compare / f"{train_conf}-{label.replace(' ', '_').replace('+', 'p')}"
         logger.info("Training %s into %s.", label, out)
         checkpoints[label] = train.main(conf, fit, [select], [global_descriptors], out,
                                         side_info=side_info, method=method)
         stage1 = out / "stage1" / "best.pt"  # absent where W is the identity
         if method == "gcsa" and stage1.exists():
             checkpoints[f"{label} (stage 1 only)"] = stage1
-    return evaluate.main([val], [global_descriptors], outputs / "compare" / f"{train_conf}.json",
+    return evaluate.main([val], [global_descriptors], compare / f"{train_conf}.json",
                          side_info=side_info, checkpoints=checkpoints)
 
 
 def cli(argv: Sequence[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--outputs", type=Path, required=True,
-                        help="outputs folder of one scene of pipelines.lamar_localize")
-    parser.add_argument("--fit", type=Path, help="training labels (default: labels-fit-*.npz)")
-    parser.add_argument("--select", type=Path, help="checkpoint-selection labels (labels-select-*)")
-    parser.add_argument("--val", type=Path, help="evaluation labels (default: labels-val-*.npz)")
+    parser.add_argument("--results", type=Path, required=True,
+                        help="results.json of a pipelines.lamar_localize run")
+    parser.add_argument("--outputs", type=Path,
+                        help="that run's --outputs (default: three levels above --results)")
+    parser.add_argument("--fit", type=Path, help="training labels (default: the run's)")
+    parser.add_argument("--select", type=Path, help="checkpoint-selection labels")
+    parser.add_argument("--val", type=Path, help="evaluation labels")
     parser.add_argument("--global_descriptors", type=Path)
     parser.add_argument("--side_info", type=Path)
     parser.add_argument("--train_conf", default="cpu", choices=sorted(train.CONFS))
     parser.add_argument("--variants", nargs="+", choices=sorted(VARIANTS))
     args = parser.parse_args(argv)
     try:
-        return main(args.outputs, args.fit, args.select, args.val, args.global_descriptors,
-                    args.side_info, args.train_conf, args.variants)
+        return main(args.results, args.outputs, args.train_conf, args.variants, fit=args.fit,
+                    select=args.select, val=args.val, global_descriptors=args.global_descriptors,
+                    side_info=args.side_info)
     except (ValueError, FileNotFoundError) as e:
         raise SystemExit(f"error: {e}") from e
 

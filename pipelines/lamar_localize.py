@@ -2,29 +2,27 @@
 
 Without `--scene_dir` it generates (once, cached) the synthetic default scene and runs on it;
 with `--scene_dir` it runs on a real LaMAR scene (e.g. datasets/lamar/CAB). Steps, each an
-hloc-style module talking through hloc/LaMAR files cached in `--outputs`:
+hloc-style module talking through hloc/LaMAR files:
 features + global descriptors -> side information -> map-map pairs (top 100 ∩ frustums, 20 m)
 -> matching -> triangulation with the known map poses -> ground-truth labels + two-stage training
 (unless `--checkpoint`) -> per re-ranker: query pairs (top `--num_candidates` re-ranked), matching,
 pycolmap localization with the top 1 and top 10 -> recall table, JSON, LaMAR poses, PNG.
 
-Every output file name carries a hash of its step's conf and of the confs of the steps it
-depends on, so a re-run with the same arguments recomputes nothing and changing one step's conf
-recomputes only what depends on it.
+Every step has its own folder in `--outputs` (`<step>/<label>-<key>/`, see gcsa_hloc.steps),
+keyed by its conf and by the identity of what it reads: the content of the scene's images and
+session files, and the keys of the steps before it. A re-run with the same inputs recomputes
+nothing, a changed input recomputes what depends on it, and h5 outputs are appended in place
+(locked, resumable), so concurrent runs into one `--outputs` share their work safely. The
+report goes to `--outputs/results/<scene folder name>/`.
 """
 from __future__ import annotations
 
 import argparse
-import hashlib
-import json
 import time
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
-
-import numpy as np
-import pycolmap
-import torch
+from typing import TYPE_CHECKING, Any, Iterator, Sequence
 
 from gcsa_hloc import (
     features,
@@ -38,19 +36,17 @@ from gcsa_hloc import (
     synthetic,
     train,
 )
-from gcsa_hloc.capture import Capture, reconstruction_from_images
-from gcsa_hloc.evaluate import load_labels, pose_errors, pose_recall, retrieval_metrics
-from gcsa_hloc.geometry import fov_overlap
-from gcsa_hloc.io import FormatError, atomic_path, pairs_to_retrieval, read_pairs, write_pairs
+from gcsa_hloc.capture import Capture, ImageRecord, reconstruction_from_images
+from gcsa_hloc.evaluate import load_labels, pose_errors, pose_recall, ranked_relevance, retrieval_metrics
+from gcsa_hloc.io import FormatError, pairs_to_retrieval, read_pairs, write_top_pairs
 from gcsa_hloc.rerank import LEARNED, RERANKERS
+from gcsa_hloc.steps import Step, Steps
 from pipelines import report
 
+if TYPE_CHECKING:  # importing pycolmap before numpy breaks Pillow's PNG writer (a zlib clash)
+    import pycolmap
 
-
-def conf_hash(*parts: Any) -> str:
-    """Short stable hash of JSON-able confs (and of the hashes of upstream steps)."""
-    text = json.dumps(parts, sort_keys=True, default=str)
-    return hashlib.sha1(text.encode()).hexdigest()[:8]
+SELECT_FRACTION = 0.15  # map training queries held out for model selection
 
 
 class Timer:
@@ -101,7 +97,7 @@ def select_query_sessions(capture: Capture, requested: Sequence[str] | None) -> 
                 f"Query session(s) {missing} are not in {capture.root}/sessions "
                 f"(found {capture.session_ids})."
             )
-        return list(requested)
+        return list(dict.fromkeys(requested))
     found = [s for s in capture.session_ids if s.startswith("query_val")]
     if not found:
         raise FormatError(f"{capture.root} has no query_val_* session; pass --queries.")
@@ -153,51 +149,258 @@ def resolve_rerankers(names: Sequence[str]) -> list[str]:
     return list(dict.fromkeys(names))
 
 
-def split_labels(labels: Path, train_out: Path, val_out: Path, val_fraction: float, seed: int) -> None:
-    """Split a training .npz by query into a training and a model-selection part."""
-    with np.load(labels) as data:
-        arrays = {k: data[k] for k in data.files}
-    num = len(arrays["query_names"])
-    val = np.zeros(num, bool)
-    val[np.random.default_rng(seed).choice(num, max(1, int(round(val_fraction * num))), replace=False)] = True
-    for path, rows in ((train_out, ~val), (val_out, val)):
-        part = {k: (v[rows] if k not in ("db_names",) and len(v) == num else v) for k, v in arrays.items()}
-        with atomic_path(path) as tmp:
-            with open(tmp, "wb") as fd:
-                np.savez(fd, **part)
+@dataclass
+class Run:
+    """What the steps of one run share: arguments, step layer, scene and its images."""
+
+    args: argparse.Namespace
+    steps: Steps
+    timer: Timer
+    scene: Path
+    capture: Capture
+    map_images: list[ImageRecord]
+    queries: dict[str, list[ImageRecord]]  # per query session
+    evaluated: list[str]  # query sessions with ground truth
+
+    @property
+    def image_dir(self) -> Path:
+        return self.scene / "sessions"
+
+    @property
+    def map_names(self) -> list[str]:
+        return [r.name for r in self.map_images]
+
+    @property
+    def query_names(self) -> list[str]:
+        return sorted(r.name for recs in self.queries.values() for r in recs)
+
+    def session(self, sid: str) -> str:
+        return self.steps.session(self.scene, sid)
+
+    def sessions(self, ids: Sequence[str]) -> dict[str, str]:
+        return {sid: self.session(sid) for sid in ids}
 
 
-def ranked_labels(pairs: Path, labels: dict, num: int) -> tuple[np.ndarray, np.ndarray]:
-    """Relevance (Q, num) of each labelled query's ranked list in a pairs file, and num_pos."""
-    retrieval = pairs_to_retrieval(read_pairs(pairs))
-    db_index = {n: i for i, n in enumerate(labels["db_names"])}
-    rel = np.zeros((len(labels["query_names"]), num), bool)
-    for qi, q in enumerate(labels["query_names"]):
-        known = dict(zip(labels["topk"][qi].tolist(), labels["labels"][qi].tolist()))
-        ranked = [db_index[n] for n in retrieval.get(str(q), [])][:num]
-        rel[qi, : len(ranked)] = [known.get(j, False) for j in ranked]
-    return rel, labels["num_pos"]
+def local_conf(args: argparse.Namespace) -> dict | str:
+    """The local feature conf, with `--max_keypoints` applied."""
+    conf = features.confs.get(args.local_features, args.local_features)
+    if args.max_keypoints is None:
+        return conf
+    if not isinstance(conf, dict):
+        raise SystemExit("error: --max_keypoints applies to our own local feature confs only")
+    return {**conf, "model": {**conf["model"], "max_num_keypoints": args.max_keypoints}}
 
 
-def oracle_pairs(path: Path, labels: dict, poses: dict[str, np.ndarray], num: int) -> Path:
-    """Pairs of each labelled query with its best candidates under the true poses.
+def extract_features(run: Run, conf: dict | str) -> Step:
+    """Local features of the map and query images (appended: other queries add to it)."""
+    step = run.steps.step("features", run.args.local_features, conf,
+                          images=run.steps.images(run.image_dir))
+    with run.timer("local features"):
+        features.main(conf, run.image_dir, image_list=run.map_names + run.query_names,
+                      feature_path=step / "features.h5")
+    return step.finish()
 
-    Candidates must overlap the query's field of view (LaMAR positional rule: 10 m sectors,
-    |dz| <= 3 m), then rank by ground-truth Sampson score: what a perfect retrieval would give,
-    so localizing with these pairs tests the localization alone. The view test matters where
-    identical rooms repeat on other floors, whose matches can reach the Sampson threshold by
-    chance.
-    """
-    db = labels["db_names"]
-    q_pose = torch.from_numpy(np.stack([poses[str(q)] for q in labels["query_names"]]))
-    db_pose = torch.from_numpy(np.stack([poses[str(n)] for n in db]))[labels["topk"]]
-    overlap = fov_overlap(q_pose[:, None].expand_as(db_pose), db_pose).numpy()
-    score = np.where(overlap > 0, labels["scores"], -np.inf)
-    order = np.argsort(-score, axis=1, kind="stable")[:, :num]
-    write_pairs(path, [(str(q), str(db[labels["topk"][i, j]]))
-                       for i, q in enumerate(labels["query_names"]) for j in order[i]
-                       if np.isfinite(score[i, j])])
-    return path
+
+def describe_globally(run: Run, feats: Step, conf: dict | str) -> Step:
+    """Global descriptors of map and queries, the vocabulary fitted on the map."""
+    step = run.steps.step("global", run.args.global_features, conf, features=feats,
+                          fit=run.session(run.args.map_session))
+    with run.timer("global descriptors"):
+        global_features.main(conf, feats / "features.h5", image_list=run.map_names + run.query_names,
+                             global_path=step / "global-feats.h5", fit_list=run.map_names,
+                             image_dir=run.image_dir)
+    return step.finish()
+
+
+def side_information(run: Run) -> Step:
+    """Database poses and radio descriptors (past-only window for queries)."""
+    sessions = [run.args.map_session, *run.queries]
+    step = run.steps.step("side_info", "lamar", {"sessions": sessions}, **run.sessions(sessions))
+    if not step.done:
+        with run.timer("side information"):
+            side_info.main(run.scene, step / "side_info.h5", sessions=sessions)
+    return step.finish()
+
+
+def match(run: Run, feats: Step, conf_name: str, pairs: Path, what: str) -> Step:
+    """Match a pairs file into the matches file of (matcher conf, features): appended."""
+    conf = matching.confs.get(conf_name, conf_name)
+    step = run.steps.step("matches", conf_name, conf, features=feats)
+    with run.timer(what):
+        matching.main(conf, pairs, feats / "features.h5", matches=step / "matches.h5")
+    return step.finish()
+
+
+def build_map(run: Run, feats: Step, glob: Step, side: Step) -> tuple[Step, Step]:
+    """Map-map pairs (top 100 whose frustums intersect), their matches, triangulation.
+
+    The pairs read only the map poses of the side information: they are keyed by the map
+    session, so other query sessions do not rebuild the map."""
+    n = run.args.num_pairs_map
+    map_id = run.session(run.args.map_session)
+    pairs = run.steps.step("pairs", f"map-top{n}", {"num_matched": n, "num_candidates": 100,
+                                                   "frustum_filter": True}, descriptors=glob, map=map_id)
+    if not pairs.done:
+        with run.timer("map pairs"):
+            pairs_from_gcsa.main(glob / "global-feats.h5", pairs / "pairs.txt", n,
+                                 query_list=run.map_names, db_list=run.map_names, reranker="none",
+                                 num_candidates=100, side_info=side / "side_info.h5",
+                                 conf={"frustum_filter": True})
+        pairs.finish()
+    matches = match(run, feats, run.args.matcher, pairs / "pairs.txt", "map matching")
+    sfm = run.steps.step("sfm", "triangulation", {"max_error": 4.0}, pairs=pairs, matches=matches,
+                         map=map_id)
+    if not sfm.done:
+        with run.timer("triangulation"):
+            localize.triangulate(sfm / "model", reconstruction_from_images(run.map_images),
+                                 run.image_dir, pairs / "pairs.txt", feats / "features.h5",
+                                 matches / "matches.h5")
+        sfm.finish()
+    return matches, sfm
+
+
+def label(run: Run, feats: Step, glob: Step, mode: str) -> Step:
+    """Sampson-score labels: the query_val images (`val`) or every map image (`train`,
+    then split off the model-selection queries) against their top candidates."""
+    args = run.args
+    val = mode == "val"
+    conf = {"mode": mode, "matcher": args.label_matcher, "seed": args.seed,
+            "num_candidates": args.num_candidates if val else args.num_label_candidates,
+            "max_queries": None if val else args.max_train_queries,
+            "select_fraction": None if val else SELECT_FRACTION}
+    label_matches = run.steps.step("matches", args.label_matcher,
+                                   matching.confs.get(args.label_matcher, args.label_matcher),
+                                   features=feats)
+    sessions = [args.map_session, *(run.evaluated if val else [])]
+    step = run.steps.step("labels", f"{mode}-{args.label_matcher}", conf, features=feats,
+                          descriptors=glob, matches=label_matches, **run.sessions(sessions))
+    if not step.done:
+        with run.timer(f"labels ({mode})"):
+            ground_truth.main(run.scene, glob / "global-feats.h5", feats / "features.h5",
+                              step / "labels.npz", mode=mode, num_candidates=conf["num_candidates"],
+                              max_queries=conf["max_queries"], matcher=args.label_matcher,
+                              matches=label_matches / "matches.h5", seed=args.seed,
+                              map_session=args.map_session, query_sessions=run.evaluated)
+            if not val:
+                ground_truth.split_labels(step / "labels.npz", step / "labels-fit.npz",
+                                          step / "labels-select.npz", SELECT_FRACTION, args.seed)
+        label_matches.finish()
+    return step.finish()
+
+
+def train_reranker(run: Run, method: str, labels: Step, glob: Step, side: Step,
+                   descriptor_conf: dict) -> Step:
+    """A CSA or GCSA checkpoint trained on the map labels (resumes an interrupted training)."""
+    conf = train.fit_to_labels(train.CONFS[run.args.train_conf], labels / "labels-fit.npz")
+    step = run.steps.step("train", f"{method}-{run.args.train_conf}", {"method": method, **conf},
+                          labels=labels, descriptors=glob, side=side)
+    if not step.done:
+        with run.timer(f"training ({method})"):
+            train.main(conf, labels / "labels-fit.npz", [labels / "labels-select.npz"],
+                       [glob / "global-feats.h5"], step.dir, side_info=side / "side_info.h5",
+                       method=method, descriptor_conf=descriptor_conf)
+    return step.finish()
+
+
+def rank(run: Run, name: str, glob: Step, side: Step, checkpoint: str | None,
+         checkpoint_path: Path | None) -> Step:
+    """Query pairs: the top `--num_candidates` re-ranked by `name`, and their top-k files."""
+    args = run.args
+    step = run.steps.step("pairs", f"query-{name}", {"reranker": name, "num": args.num_candidates,
+                                                   "num_loc": sorted(set(args.num_loc))},
+                          descriptors=glob, side=side, checkpoint=checkpoint,
+                          queries=run.sessions(list(run.queries)),
+                          map=run.session(args.map_session))
+    if not step.done:
+        with run.timer(f"re-ranking ({name})"):
+            pairs_from_gcsa.main(glob / "global-feats.h5", step / "pairs.txt", args.num_candidates,
+                                 query_list=run.query_names, db_list=run.map_names, reranker=name,
+                                 num_candidates=args.num_candidates, checkpoint=checkpoint_path,
+                                 side_info=side / "side_info.h5")
+            write_top_pairs(step / "pairs.txt", args.num_loc)
+        step.finish()
+    return step
+
+
+def oracle(run: Run, labels: Step) -> Step:
+    """Pairs from the true poses (the best-scoring overlapping candidates of each query)."""
+    num_loc = sorted(set(run.args.num_loc))
+    step = run.steps.step("pairs", "query-oracle", {"reranker": "oracle", "num_loc": num_loc},
+                          labels=labels)
+    if not step.done:
+        poses = {r.name: r.cam_to_world for r in run.map_images}
+        poses.update({r.name: r.cam_to_world for sid in run.evaluated for r in run.queries[sid]})
+        ground_truth.oracle_pairs(step / "pairs.txt", load_labels(labels / "labels.npz"), poses,
+                                  max(num_loc))
+        write_top_pairs(step / "pairs.txt", num_loc)
+    return step.finish()
+
+
+def localize_queries(run: Run, ranking: Step, k: int, feats: Step, matches: Step, sfm: Step,
+                     reconstruction: pycolmap.Reconstruction, loc_queries: list[localize.Query]
+                     ) -> Step:
+    """Poses of the queries from their top-k pairs: hloc results and LaMAR poses files."""
+    rig = not run.args.per_camera
+    step = run.steps.step("localization", f"{ranking.label}-top{k}", {"k": k, "rig": rig},
+                          pairs=ranking, matches=matches, sfm=sfm, features=feats,
+                          queries=run.sessions(list(run.queries)))
+    if not step.done:
+        with run.timer("localization"):
+            pairs = pairs_to_retrieval(read_pairs(ranking / f"pairs-top{k}.txt"))
+            res = localize.localize(reconstruction, loc_queries, pairs, feats / "features.h5",
+                                    matches / "matches.h5", rig=rig)
+            localize.write_results(step / "results.txt", res)
+            localize.write_session_poses(step / f"poses_{run.scene.name}", res, loc_queries)
+    return step.finish()
+
+
+def evaluate(run: Run, rankings: dict[str, Step], localized: dict[tuple[str, int], Step],
+             labels: dict | None) -> tuple[dict, dict]:
+    """Pose recall per device and top-k, retrieval metrics per re-ranker; and the errors."""
+    results: dict[str, Any] = {"scene": str(run.scene), "rerankers": {}}
+    errors: dict[str, dict] = {}
+    for (name, k), step in localized.items():
+        estimates = localize.read_results(step / "results.txt")
+        entry = results["rerankers"].setdefault(name, {"localization": {}, "retrieval": None})
+        entry.setdefault("poses", {})[f"top{k}"] = step.identity
+        for sid in run.evaluated:
+            device = device_of(sid)
+            gt = {r.name: r.cam_to_world for r in run.queries[sid]}
+            rot, trans = pose_errors(estimates, gt)
+            recall = pose_recall(rot, trans)
+            loc = entry["localization"].setdefault(device, {"num_queries": len(gt)})
+            loc[f"top{k}"] = {th: 100 * recall[f"({deg:g}deg, {m:g}m)"]
+                              for th, (deg, m) in report.THRESHOLDS.items()}
+            errors.setdefault(name, {}).setdefault(device, {})[f"top{k}"] = (rot, trans)
+        if labels is not None and name != "oracle" and entry["retrieval"] is None:
+            retrieval = pairs_to_retrieval(read_pairs(rankings[name] / "pairs.txt"))
+            rel, num_pos = ranked_relevance(retrieval, labels, run.args.num_candidates)
+            metrics = retrieval_metrics(rel, num_pos)
+            entry["retrieval"] = {"map@10": 100 * metrics["mAP@10"],
+                                  "recall@10": 100 * metrics["Recall@10"]}
+    return results, errors
+
+
+def start(args: argparse.Namespace) -> Run:
+    """Read the scene and check every name and session before the first step runs."""
+    timer = Timer()
+    with timer("scene"):
+        scene = prepare_scene(args)
+    capture = Capture(scene)
+    query_sessions = select_query_sessions(capture, args.queries)
+    if args.map_session not in capture.session_ids:
+        raise FormatError(f"The map session {args.map_session} is not in {scene}/sessions "
+                          f"(found {capture.session_ids}).")
+    with timer("read capture"):
+        map_images = [r for r in capture.session(args.map_session).images()
+                      if r.cam_to_world is not None]
+        queries = {sid: capture.session(sid).query_images() for sid in query_sessions}
+    if not map_images:
+        raise FormatError(f"The session {args.map_session} of {scene} has no image with a known pose.")
+    evaluated = [sid for sid in query_sessions if capture.session(sid).ground_truth_available()]
+    for sid in sorted(set(query_sessions) - set(evaluated)):
+        logger.warning("Session %s has no ground truth: its poses are written, not evaluated.", sid)
+    return Run(args, Steps(args.outputs), timer, scene, capture, map_images, queries, evaluated)
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
@@ -216,166 +419,50 @@ def main(argv: Sequence[str] | None = None) -> dict:
 def run(args: argparse.Namespace) -> dict:
     """The pipeline steps for parsed arguments (see the module docstring)."""
     rerankers = resolve_rerankers(args.reranker)
-    pycolmap.logging.minloglevel = 1  # COLMAP's per-image INFO lines drown the progress bars
-    timer = Timer()
-    with timer("scene"):
-        scene = prepare_scene(args)
-    capture = Capture(scene)
-    query_sessions = select_query_sessions(capture, args.queries)
-    with timer("read capture"):
-        map_images = [r for r in capture.session(args.map_session).images() if r.cam_to_world is not None]
-        queries = {sid: capture.session(sid).query_images() for sid in query_sessions}
-    if not map_images:
-        raise SystemExit(f"error: the session {args.map_session} of {scene} has no image with a known pose.")
-    out = Path(args.outputs) / scene.name
-    out.mkdir(parents=True, exist_ok=True)
-    image_dir = scene / "sessions"
-    map_names = [r.name for r in map_images]
-    query_names = sorted(r.name for recs in queries.values() for r in recs)
-    evaluated = [sid for sid in query_sessions if capture.session(sid).ground_truth_available()]
-    for sid in sorted(set(query_sessions) - set(evaluated)):
-        logger.warning("Session %s has no ground truth: its poses are written, not evaluated.", sid)
+    localize.quiet_colmap()
+    r = start(args)
+    local, glob_conf = local_conf(args), global_features.confs.get(args.global_features,
+                                                                   args.global_features)
+    feats = extract_features(r, local)
+    glob = describe_globally(r, feats, glob_conf)
+    side = side_information(r)
+    matches, sfm = build_map(r, feats, glob, side)
+    labels_val = label(r, feats, glob, "val") if r.evaluated else None
 
-    # 1. local and global features of map and queries
-    local_conf = features.confs.get(args.local_features, args.local_features)
-    if args.max_keypoints is not None:
-        if not isinstance(local_conf, dict):
-            raise SystemExit("error: --max_keypoints applies to our own local feature confs only")
-        local_conf = {**local_conf, "model": {**local_conf["model"], "max_num_keypoints": args.max_keypoints}}
-    key_local = conf_hash(local_conf)
-    feats = out / f"features-{key_local}.h5"
-    with timer("local features"):
-        features.main(local_conf, image_dir, image_list=map_names + query_names, feature_path=feats)
-    global_conf = global_features.confs.get(args.global_features, args.global_features)
-    key_global = conf_hash(global_conf, key_local, args.map_session)
-    global_path = out / f"global-{key_global}.h5"
-    with timer("global descriptors"):
-        global_features.main(global_conf, feats, image_list=map_names + query_names, global_path=global_path,
-                             fit_list=map_names, fit_prefix=None, image_dir=image_dir)
-    descriptor_conf = {"local": local_conf, "global": global_conf}
-
-    # 2. side information (database poses, radio descriptors with a past-only window for queries)
-    key_side = conf_hash("side", args.map_session, query_sessions)
-    side_path = out / f"side-info-{key_side}.h5"
-    with timer("side information"):
-        if not side_path.exists():
-            side_info.main(scene, side_path, sessions=[args.map_session, *query_sessions])
-
-    # 3. map: pairs (top 100 by similarity whose frustums intersect), matching, triangulation
-    match_conf = matching.confs.get(args.matcher, args.matcher)
-    key_match = conf_hash(match_conf, key_local)
-    matches = out / f"matches-{key_match}.h5"
-    key_map = conf_hash("map", key_global, args.num_pairs_map)
-    pairs_map = out / f"pairs-map-{key_map}.txt"
-    with timer("map pairs"):
-        if not pairs_map.exists():
-            pairs_from_gcsa.main(global_path, pairs_map, args.num_pairs_map, query_list=map_names,
-                                 db_list=map_names, reranker="none", num_candidates=100,
-                                 side_info=side_path, conf={"frustum_filter": True})
-    with timer("map matching"):
-        matching.main(match_conf, pairs_map, feats, matches=matches)
-    sfm_dir = out / f"sfm-{conf_hash(key_map, key_match)}"
-    with timer("triangulation"):
-        if not (sfm_dir / "points3D.bin").exists():
-            localize.triangulate(sfm_dir, reconstruction_from_images(map_images), image_dir, pairs_map, feats, matches)
-    reconstruction = pycolmap.Reconstruction(sfm_dir)
-
-    # 4. labels and training of the learned re-rankers
-    label_conf = dict(matcher=args.label_matcher, num_train=args.num_label_candidates,
-                      max_train_queries=args.max_train_queries, num_val=args.num_candidates)
-    key_labels = conf_hash(label_conf, key_global)
-    label_kw = dict(matcher=args.label_matcher, map_session=args.map_session, seed=args.seed)
-    labels_val = None
-    if evaluated:
-        labels_val = out / f"labels-val-{key_labels}.npz"
-        with timer("labels (val)"):
-            if not labels_val.exists():
-                ground_truth.main(scene, global_path, feats, labels_val, mode="val",
-                                  num_candidates=args.num_candidates, query_sessions=evaluated, **label_kw)
     checkpoints = {"gcsa": args.checkpoint, "csa": args.csa_checkpoint}
-    needs_training = [m for m in LEARNED if m in rerankers and checkpoints[m] is None]
-    if needs_training:
-        labels_all = out / f"labels-train-{key_labels}.npz"
-        with timer("labels (train)"):
-            if not labels_all.exists():
-                ground_truth.main(scene, global_path, feats, labels_all, mode="train",
-                                  num_candidates=args.num_label_candidates,
-                                  max_queries=args.max_train_queries, **label_kw)
-        labels_fit, labels_sel = out / f"labels-fit-{key_labels}.npz", out / f"labels-select-{key_labels}.npz"
-        if not labels_sel.exists():
-            split_labels(labels_all, labels_fit, labels_sel, 0.15, args.seed)
-        train_conf = train.fit_to_labels(train.CONFS[args.train_conf], labels_fit)
-        for method in needs_training:
-            with timer(f"training ({method})"):
-                checkpoints[method] = train.main(
-                    train_conf, labels_fit, [labels_sel], [global_path],
-                    out / f"train-{method}-{conf_hash(train_conf, key_labels, key_side)}",
-                    side_info=side_path, method=method, descriptor_conf=descriptor_conf)
+    identities = {m: r.steps.file(p) for m, p in checkpoints.items()}
+    to_train = [m for m in LEARNED if m in rerankers and checkpoints[m] is None]
+    labels_train = None
+    if to_train:
+        labels_train = label(r, feats, glob, "train")
+        for method in to_train:
+            trained = train_reranker(r, method, labels_train, glob, side,
+                                     {"local": local, "global": glob_conf})
+            checkpoints[method], identities[method] = trained / f"{method}.pt", trained.identity
+    rankings = {name: rank(r, name, glob, side, identities.get(name), checkpoints.get(name))
+                for name in rerankers}
+    if args.oracle and labels_val is not None:
+        rankings["oracle"] = oracle(r, labels_val)
+    for name, ranking in rankings.items():
+        match(r, feats, args.matcher, ranking / f"pairs-top{max(args.num_loc)}.txt",
+              "query matching")
 
-    # 5. per re-ranker: ranked candidates, then matching of the top num_loc, localization
-    num_loc = sorted(set(args.num_loc))
-    loc_queries = localize.queries_from_capture(capture, query_sessions)
-    ranked = {}
-    for name in rerankers:
-        key = conf_hash(name, key_global, key_side, args.num_candidates,
-                        str(checkpoints.get(name)) if name in LEARNED else None)
-        ranked[name] = out / f"pairs-query-{name}-{key}.txt"
-        with timer(f"re-ranking ({name})"):
-            if not ranked[name].exists():
-                pairs_from_gcsa.main(global_path, ranked[name], args.num_candidates, query_list=query_names,
-                                     db_list=map_names, reranker=name, num_candidates=args.num_candidates,
-                                     checkpoint=checkpoints.get(name), side_info=side_path)
-    labels = load_labels(labels_val) if labels_val is not None else None
-    if args.oracle and labels is not None:
-        poses = {r.name: r.cam_to_world for r in map_images}
-        poses.update({r.name: r.cam_to_world for sid in evaluated for r in queries[sid]})
-        ranked["oracle"] = oracle_pairs(out / f"pairs-query-oracle-{key_labels}.txt", labels, poses,
-                                        max(num_loc))
-    loc_pairs = {}
-    for name, path in ranked.items():
-        retrieval = pairs_to_retrieval(read_pairs(path))
-        for k in num_loc:
-            loc_pairs[name, k] = path.with_name(f"{path.stem}-top{k}.txt")
-            write_pairs(loc_pairs[name, k], [(q, r) for q, rs in retrieval.items() for r in rs[:k]])
-    all_pairs = out / f"pairs-query-union-{conf_hash(sorted(str(p) for p in loc_pairs.values()))}.txt"
-    write_pairs(all_pairs, sorted({p for f in loc_pairs.values() for p in read_pairs(f)}))
-    with timer("query matching"):
-        matching.main(match_conf, all_pairs, feats, matches=matches)
-
-    results: dict[str, Any] = {"scene": str(scene), "rerankers": {}}
-    errors: dict[str, dict] = {}
-    for (name, k), pairs in loc_pairs.items():
-        key_loc = conf_hash(key_match, sfm_dir.name, args.per_camera)
-        res_path = pairs.with_name(f"results-{pairs.stem.removeprefix('pairs-query-')}-{key_loc}.txt")
-        with timer("localization"):
-            if not res_path.exists():
-                res = localize.localize(reconstruction, loc_queries, pairs_to_retrieval(read_pairs(pairs)),
-                                        feats, matches, rig=not args.per_camera)
-                localize.write_results(res_path, res)
-                for sid in query_sessions:
-                    sq = [q for q in loc_queries if q.name.startswith(sid + "/")]
-                    localize.write_lamar_poses(res_path.with_name(f"{res_path.stem}-{scene.name}_{sid}.txt"),
-                                               localize.lamar_poses(res, sq))
-        estimates = localize.read_results(res_path)
-        entry = results["rerankers"].setdefault(name, {"localization": {}, "retrieval": None})
-        for sid in evaluated:
-            device = device_of(sid)
-            gt = {r.name: r.cam_to_world for r in queries[sid]}
-            rot, trans = pose_errors(estimates, gt)
-            recall = pose_recall(rot, trans)
-            loc = entry["localization"].setdefault(device, {"num_queries": len(gt)})
-            loc[f"top{k}"] = {th: 100 * recall[f"({deg:g}deg, {m:g}m)"] for th, (deg, m) in report.THRESHOLDS.items()}
-            errors.setdefault(name, {}).setdefault(device, {})[f"top{k}"] = (rot, trans)
-        if labels is not None and name != "oracle" and entry["retrieval"] is None:
-            rel, num_pos = ranked_labels(ranked[name], labels, args.num_candidates)
-            metrics = retrieval_metrics(rel, num_pos)
-            entry["retrieval"] = {"map@10": 100 * metrics["mAP@10"], "recall@10": 100 * metrics["Recall@10"]}
-    json_path = args.json or out / "results.json"
+    reconstruction = localize.load_model(sfm / "model")
+    loc_queries = localize.queries_from_capture(r.capture, list(r.queries))
+    localized = {(name, k): localize_queries(r, ranking, k, feats, matches, sfm, reconstruction,
+                                             loc_queries)
+                 for name, ranking in rankings.items() for k in sorted(set(args.num_loc))}
+    labels = load_labels(labels_val / "labels.npz") if labels_val is not None else None
+    results, errors = evaluate(r, rankings, localized, labels)
+    used = {"features": feats, "global": glob, "side_info": side, "matches": matches, "sfm": sfm,
+            "labels_val": labels_val, "labels_train": labels_train}
+    results["steps"] = {k: v.identity for k, v in used.items() if v is not None}
+    json_path = args.json or args.outputs / "results" / r.scene.name / "results.json"
     report.write_json(json_path, results)
     if errors:
         report.plot_recall_curves(json_path.with_suffix(".png"), errors)
     print(report.format_table(results))
-    print(timer.summary())
+    print(r.timer.summary())
     logger.info("Results in %s.", json_path)
     return results
 

@@ -22,7 +22,7 @@ def format_table(results: dict) -> str:
     for name, res in results["rerankers"].items():
         retrieval = res.get("retrieval") or {}
         for device, loc in res["localization"].items():
-            cells = [loc[top][th] for top in ("top1", "top10") for th in THRESHOLDS]
+            cells = [loc.get(top, {}).get(th) for top in ("top1", "top10") for th in THRESHOLDS]
             cells = [f"{c:.1f}" if c is not None else "-" for c in cells]
             r = [retrieval.get("map@10"), retrieval.get("recall@10")]
             r = [f"{x:.1f}" if x is not None else "-" for x in r]

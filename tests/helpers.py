@@ -1,6 +1,10 @@
 """Small helpers shared by several test modules."""
+from pathlib import Path
+
 import numpy as np
 import pycolmap
+
+from gcsa_hloc import features
 
 CAMERA = pycolmap.Camera(model="PINHOLE", width=320, height=240, params=[260, 255, 161.3, 118.7])
 
@@ -15,3 +19,10 @@ def look_at(center, target, up=(0, 0, 1)) -> np.ndarray:
     T[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
     T[:3, 3] = center
     return T
+
+
+def shared_features(tmp_path_factory, scene: Path, names: list[str]) -> Path:
+    """Default local features of `names`, in one file per test session (extracted once)."""
+    path = tmp_path_factory.getbasetemp() / "shared-features" / "feats.h5"
+    return features.main(features.DEFAULT_CONF, scene / "sessions", image_list=names,
+                         feature_path=path)

@@ -6,12 +6,12 @@ import numpy as np
 import pycolmap
 import pytest
 
-from gcsa_hloc import features, ground_truth, synthetic
+from gcsa_hloc import ground_truth, synthetic
 from gcsa_hloc.capture import Capture
 from gcsa_hloc.geometry import fundamental_matrix, invert_pose
 from gcsa_hloc.io import FormatError, names_to_pair, write_global_descriptors
 
-from helpers import CAMERA, look_at  # noqa: E402
+from helpers import CAMERA, look_at, shared_features  # noqa: E402
 
 
 def project(camera, cam_to_world, X) -> np.ndarray:
@@ -130,13 +130,6 @@ def test_matches_beyond_keypoints_are_an_error(tmp_path, two_views):
 
 
 # --------------------------------------------------------------------------- tiny scene
-
-
-def shared_features(tmp_path_factory, scene: Path, names: list[str]) -> Path:
-    """Default local features of `names`, in one file per test session (extracted once)."""
-    path = tmp_path_factory.getbasetemp() / "shared-features" / "feats.h5"
-    return features.main(features.DEFAULT_CONF, scene / "sessions", image_list=names,
-                         feature_path=path)
 
 
 @pytest.fixture(scope="module")

@@ -1,4 +1,6 @@
 """hloc-format readers/writers: layouts, atomic writes, pair-file errors."""
+import re
+
 import h5py
 import numpy as np
 import pytest
@@ -79,3 +81,53 @@ def test_image_list_skips_comments(tmp_path):
     path = tmp_path / "list.txt"
     path.write_text("# header\nq/a.jpg PINHOLE 10 10 1 1 5 5\n\nq/b.jpg\n")
     assert io.read_image_list(path) == ["q/a.jpg", "q/b.jpg"]
+
+
+def hloc_names(path) -> list[str]:
+    """hloc's definition: the parent group of every dataset visititems meets."""
+    names = set()
+    with h5py.File(path, "r") as fd:
+        fd.visititems(lambda _, obj: names.add(obj.parent.name.strip("/"))
+                      if isinstance(obj, h5py.Dataset) else None)
+    return sorted(names)
+
+
+def test_list_h5_names_is_hloc_listing(tmp_path):
+    path = tmp_path / "odd.h5"
+    with h5py.File(path, "w") as fd:
+        fd["root_dataset"] = 1  # lists ''
+        fd["a/b.jpg/keypoints"] = np.zeros((2, 2))
+        fd["a/b.jpg/sub/x"] = 1  # a group holding datasets and a group
+        fd["q/c.jpg/descriptors"] = np.zeros((4, 2))
+        fd.create_group("empty/d.jpg")  # no dataset: not listed
+        fd["link"] = h5py.SoftLink("/a/b.jpg")  # not followed, as visititems
+    assert io.list_h5_names(path) == hloc_names(path) == ["", "a/b.jpg", "a/b.jpg/sub", "q/c.jpg"]
+
+
+def test_read_global_descriptors_uses_listed_names_and_checks_shapes(tmp_path, monkeypatch):
+    path = tmp_path / "g.h5"
+    desc = np.arange(12, dtype=np.float16).reshape(3, 4)
+    io.write_global_descriptors(path, ["a", "b/c", "d"], desc, as_half=True)
+    listed = {path: io.list_h5_names(path)}
+    monkeypatch.setattr(io, "list_h5_names", lambda p: pytest.fail("listed again"))
+    names, got = io.read_global_descriptors(path, ["d", "a"], listed=listed)
+    assert names == ["d", "a"] and got.dtype == np.float32
+    np.testing.assert_array_equal(got, desc[[2, 0]].astype(np.float32))
+    monkeypatch.undo()
+    with h5py.File(path, "a") as fd:
+        del fd["b/c/global_descriptor"]
+        fd["b/c/global_descriptor"] = np.zeros((1, 4), np.float32)  # hloc's (1, D) pitfall
+    with pytest.raises(io.FormatError, match=r"1-D of one size, found shapes \[\(1, 4\), \(4,\)\]"):
+        io.read_global_descriptors(path)
+
+
+@pytest.mark.parametrize("bad", [("a\tb", "c"), ("a", "c "), ("", "c"), ("a", "b\nc")])
+def test_write_pairs_names_the_bad_pair(tmp_path, bad):
+    good = [("q/1.jpg", "db/2.jpg")] * 3
+    with pytest.raises(io.FormatError, match=f"spaces: {re.escape(repr(bad[0]))} {re.escape(repr(bad[1]))}"):
+        io.write_pairs(tmp_path / "x.txt", [*good, bad, *good])
+    assert not (tmp_path / "x.txt").exists()
+    io.write_pairs(tmp_path / "ok.txt", good)
+    assert (tmp_path / "ok.txt").read_text() == "q/1.jpg db/2.jpg\n" * 3
+    io.write_pairs(tmp_path / "empty.txt", iter([]))
+    assert (tmp_path / "empty.txt").read_text() == ""

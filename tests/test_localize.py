@@ -4,12 +4,12 @@ import numpy as np
 import pycolmap
 import pytest
 
-from gcsa_hloc import features, localize, matching, synthetic
+from gcsa_hloc import localize, matching, synthetic
 from gcsa_hloc.capture import Capture, reconstruction_from_images
 from gcsa_hloc.geometry import invert_pose, pose_matrix, rotation_error_deg
 from gcsa_hloc.io import FormatError, names_to_pair, write_pairs
 
-from helpers import CAMERA, look_at  # noqa: E402
+from helpers import CAMERA, look_at, shared_features  # noqa: E402
 
 
 def pose_errors(T_est, T_gt) -> tuple[float, float]:
@@ -193,9 +193,7 @@ def room(tiny_scene, tmp_path_factory):
     records = {r.name: r for r in cap.session("map").images()}
     first = min(rooms[n] for n in records)
     names = sorted(n for n in records if rooms[n] == first)
-    feats = features.main(features.DEFAULT_CONF, tiny_scene / "sessions", image_list=names,
-                          feature_path=tmp_path_factory.getbasetemp() / "shared-features" /
-                          "feats.h5")
+    feats = shared_features(tmp_path_factory, tiny_scene, names)
     out = tmp_path_factory.mktemp("room")
     pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
     write_pairs(out / "pairs-all.txt", pairs)

@@ -9,6 +9,8 @@ from gcsa_hloc import features, ground_truth, matching, synthetic
 from gcsa_hloc.capture import Capture
 from gcsa_hloc.io import FormatError, names_to_pair, read_matches, write_pairs
 
+from helpers import shared_features  # noqa: E402
+
 
 def write_features(path: Path, feats: dict[str, dict]) -> Path:
     with h5py.File(path, "w") as fd:
@@ -150,9 +152,7 @@ def test_lightglue_on_tiny_scene(tiny_scene, tmp_path_factory, tmp_path):
     records = {r.name: r for r in cap.session("map").images()}
     first = min(rooms[n] for n in records)
     names = sorted(n for n in records if rooms[n] == first and "/ios_" in n)
-    feats = features.main(features.DEFAULT_CONF, tiny_scene / "sessions", image_list=names,
-                          feature_path=tmp_path_factory.getbasetemp() / "shared-features" /
-                          "feats.h5")
+    feats = shared_features(tmp_path_factory, tiny_scene, names)
     pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
     write_pairs(tmp_path / "all.txt", pairs)
     mnn = matching.main("mnn", tmp_path / "all.txt", feats, matches=tmp_path / "mnn.h5")
@@ -168,3 +168,51 @@ def test_lightglue_on_tiny_scene(tiny_scene, tmp_path_factory, tmp_path):
     for i in range(len(best)):
         e = eps2[owner == i]
         assert len(e) >= 30 and np.mean(e < ground_truth.TAU2) > 0.7
+
+
+KILL_AFTER = """
+import os, signal, sys
+from functools import partial
+from gcsa_hloc import matching
+from gcsa_hloc.io import H5Appender
+matching.H5Appender = partial(H5Appender, batch_size=8)  # flush often: the test kills mid-step
+calls, mnn = [0], matching.mutual_nn
+def dying(*args, **kwargs):
+    calls[0] += 1
+    if calls[0] > int(sys.argv[4]):
+        os.kill(os.getpid(), signal.SIGKILL)
+    return mnn(*args, **kwargs)
+matching.mutual_nn = dying
+matching.main({"output": "m", "model": {**matching.confs["mnn"]["model"], "batch_size": 4}},
+              sys.argv[1], sys.argv[2], matches=sys.argv[3])
+"""
+
+
+def test_killed_matching_resumes_without_recomputing_finished_pairs(tmp_path, monkeypatch):
+    import subprocess
+    import sys
+
+    rng = np.random.default_rng(1)
+    names = [f"db/{i:02d}.jpg" for i in range(16)]
+    feats = write_features(tmp_path / "feats.h5", {
+        n: {"keypoints": rng.uniform(0, [319, 239], (40, 2)), "descriptors": rng.normal(size=(40, 16))}
+        for n in names})
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]  # 120 pairs
+    write_pairs(tmp_path / "pairs.txt", pairs)
+    conf = {"output": "m", "model": {**matching.confs["mnn"]["model"], "batch_size": 4}}
+    matches = tmp_path / "m.h5"
+    proc = subprocess.run([sys.executable, "-c", KILL_AFTER, str(tmp_path / "pairs.txt"), str(feats),
+                           str(matches), "10"])
+    assert proc.returncode != 0  # killed after 10 batches of 4 pairs, 40 matched
+    done = len(matching.list_h5_names(matches))
+    assert 32 <= done <= 40  # the finished batches of 8 writes are kept
+    computed = []
+    mnn = matching.mutual_nn
+    monkeypatch.setattr(matching, "mutual_nn", lambda d0, *a: computed.append(len(d0)) or mnn(d0, *a))
+    matching.main(conf, tmp_path / "pairs.txt", feats, matches=matches)
+    assert sum(computed) == len(pairs) - done  # nothing finished is matched again
+    monkeypatch.undo()
+    fresh = matching.main(conf, tmp_path / "pairs.txt", feats, matches=tmp_path / "fresh.h5")
+    for a, b in pairs:
+        for x, y in zip(read_matches(matches, a, b), read_matches(fresh, a, b)):
+            np.testing.assert_array_equal(x, y)

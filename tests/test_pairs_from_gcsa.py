@@ -257,3 +257,25 @@ def test_cli_exit_code_in_a_subprocess(files, tmp_path):
     assert bad.returncode != 0 and "needs a checkpoint" in bad.stderr and not out.exists()
     cli(cmd[3:] + ["--reranker", "none"])  # the same command line in-process
     assert len(read_pairs(out)) == 3 * 25
+
+
+def test_each_descriptor_file_is_listed_once(files, monkeypatch):
+    from gcsa_hloc import io, pairs_from_gcsa
+
+    calls = []
+    listing = io.list_h5_names
+
+    def counted(path):
+        calls.append(Path(path))
+        return listing(path)
+
+    monkeypatch.setattr(io, "list_h5_names", counted)
+    monkeypatch.setattr(pairs_from_gcsa, "list_h5_names", counted)
+    main(files["path"], files["dir"] / "p.txt", 5, query_prefix="query/", db_prefix="db/", reranker="none")
+    assert calls == [files["path"]]
+    other = files["dir"] / "db2.h5"
+    write_global_descriptors(other, ["db/000.jpg"], random_desc(1, seed=5))
+    calls.clear()
+    main(files["path"], files["dir"] / "p.txt", 5, query_prefix="query/",
+         db_descriptors=[files["path"], other], reranker="none")
+    assert sorted(calls) == sorted([files["path"], other])

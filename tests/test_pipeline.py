@@ -1,12 +1,19 @@
 """End to end: pipelines.lamar_localize on the tiny synthetic scene, every re-ranker."""
 import json
 import logging
+import os
 import shutil
+import stat
+import subprocess
+import sys
 
+import h5py
 import numpy as np
 import pytest
 
-from gcsa_hloc.io import pairs_to_retrieval, read_global_descriptors, read_pairs
+from gcsa_hloc import synthetic
+from gcsa_hloc.evaluate import load_labels
+from gcsa_hloc.io import find_pair, list_h5_names, pairs_to_retrieval, read_global_descriptors, read_pairs
 from gcsa_hloc.model import GCSA, save_checkpoint
 from gcsa_hloc.rerank import RERANKERS
 from pipelines import compare_rerankers, lamar_localize
@@ -21,12 +28,16 @@ def run(tiny_scene, tmp_path_factory):
     results = lamar_localize.main(
         ["--scene_dir", str(tiny_scene), "--outputs", str(out), "--reranker", "all", "--oracle",
          *ARGS])
-    return tiny_scene, out / tiny_scene.name, results
+    return tiny_scene, out, results
+
+
+def report_dir(out, scene):
+    return out / "results" / scene.name
 
 
 def test_json_schema(run):
-    _, out, results = run
-    on_disk = json.loads((out / "results.json").read_text())
+    scene, out, results = run
+    on_disk = json.loads((report_dir(out, scene) / "results.json").read_text())
     assert on_disk == json.loads(json.dumps(results))
     assert isinstance(on_disk["scene"], str)
     assert set(on_disk["rerankers"]) == set(RERANKERS) | {"oracle"}
@@ -41,18 +52,21 @@ def test_json_schema(run):
         if name != "oracle":
             assert set(entry["retrieval"]) == {"map@10", "recall@10"}
             assert all(0 <= v <= 100 for v in entry["retrieval"].values())
-    assert (out / "results.png").stat().st_size > 0
-    # LaMAR submission poses, per query session
-    assert list(out.glob("results-gcsa-*-top1-*_query_val_hololens.txt"))
+    assert (report_dir(out, scene) / "results.png").stat().st_size > 0
+    # every step in its own folder with its configuration; LaMAR submission poses per session
+    for step in on_disk["steps"].values():
+        assert json.loads((out / step / "configuration.json").read_text())["key"] in step
+    poses = out / on_disk["rerankers"]["gcsa"]["poses"]["top1"]
+    assert (poses / f"poses_{scene.name}_query_val_hololens.txt").exists()
 
 
 def test_none_reproduces_hloc_retrieval(run):
     """`none` pairs = brute-force dot product, self/negative pairs dropped, descending."""
-    _, out, _ = run
-    pairs = [p for p in out.glob("pairs-query-none-*-top10.txt")]
+    _, out, results = run
+    pairs = list(out.glob("pairs/query-none-*/pairs-top10.txt"))
     assert len(pairs) == 1
     retrieval = pairs_to_retrieval(read_pairs(pairs[0]))
-    global_path = next(p for p in out.glob("global-*.h5"))
+    global_path = out / results["steps"]["global"] / "global-feats.h5"
     names, desc = read_global_descriptors(global_path)
     db = [i for i, n in enumerate(names) if n.startswith("map/")]
     for q, got in retrieval.items():
@@ -72,60 +86,66 @@ def test_oracle_retrieval_localizes_nearly_every_query(run):
 
 
 def scene_copy(run, tmp_path, name):
-    """The tiny scene under another name, with the module run's outputs copied as its cache."""
-    scene, out, _ = run
+    """The tiny scene under another name; its content is the same, so the module run's
+    outputs (passed as --outputs) serve as its cache."""
+    scene, _, _ = run
     copy = tmp_path / name
     shutil.copytree(scene, copy)
-    shutil.copytree(out, tmp_path / "outputs" / name)
     return copy
 
 
 def test_query_session_without_ground_truth_is_localized_not_evaluated(run, tmp_path, caplog):
+    _, out, _ = run
     scene = scene_copy(run, tmp_path, "tiny-nogt")
     (scene / "sessions/query_val_phone/proc/alignment_trajectories.txt").unlink()
-    pattern = "results-none-*-top1-*_query_val_phone.txt"
-    cached = set((tmp_path / "outputs" / scene.name).glob(pattern))
     with caplog.at_level(logging.WARNING, logger="gcsa_hloc"):
         results = lamar_localize.main(
-            ["--scene_dir", str(scene), "--outputs", str(tmp_path / "outputs"), "--reranker", "none",
+            ["--scene_dir", str(scene), "--outputs", str(out), "--reranker", "none",
              "--queries", "query_val_phone", *ARGS])
     assert "query_val_phone has no ground truth" in caplog.text
     assert results["rerankers"]["none"]["localization"] == {}
-    [poses] = set((tmp_path / "outputs" / scene.name).glob(pattern)) - cached
+    poses = out / results["rerankers"]["none"]["poses"]["top1"] / "poses_tiny-nogt_query_val_phone.txt"
     lines = [line for line in poses.read_text().splitlines() if not line.startswith("#")]
     assert 0 < len(lines) <= 8  # localized phone queries (no fallback pose for failures)
 
 
 def test_checkpoint_for_another_descriptor_exits_with_message(run, tmp_path):
+    _, out, _ = run
     scene = scene_copy(run, tmp_path, "tiny-ckpt")
     ckpt = save_checkpoint(tmp_path / "gcsa16.pt", GCSA(16, 16, 8, 4, 4, 1, 2, 4 + 5), ["positional-db", "radio"])
     with pytest.raises(SystemExit, match="error: .*16-D"):
-        lamar_localize.main(["--scene_dir", str(scene), "--outputs", str(tmp_path / "outputs"),
+        lamar_localize.main(["--scene_dir", str(scene), "--outputs", str(out),
                              "--reranker", "gcsa", "--checkpoint", str(ckpt), *ARGS])
 
 
-def test_warm_rerun_recomputes_nothing(run, capsys):
+def test_warm_rerun_recomputes_nothing(run):
+    """Nothing in any step folder is rewritten: h5 files, labels, checkpoints in sub-folders,
+    pairs and results files."""
     scene, out, results = run
-    before = {p: p.stat().st_mtime_ns for p in out.iterdir() if p.suffix in (".h5", ".npz", ".pt")}
+    files = [p for p in out.rglob("*") if p.suffix in (".h5", ".npz", ".pt", ".txt", ".bin")
+             and "results" not in p.relative_to(out).parts[:1]]
+    assert any(p.suffix == ".pt" and p.parent.name == "stage2" for p in files)
+    assert any(p.name == "pairs-top10.txt" for p in files)
+    before = {p: p.stat().st_mtime_ns for p in files}
     again = lamar_localize.main(
-        ["--scene_dir", str(scene), "--outputs", str(out.parent), "--reranker", "all", "--oracle",
+        ["--scene_dir", str(scene), "--outputs", str(out), "--reranker", "all", "--oracle",
          *ARGS])
     assert again == results
-    after = {p: p.stat().st_mtime_ns for p in before}
-    assert after == before
+    assert {p: p.stat().st_mtime_ns for p in before} == before
 
 
 def test_comparison_trains_variants_and_tables_every_reranker(run):
-    _, out, _ = run
-    report = compare_rerankers.main(out, train_conf="tiny", variants=["csa", "gcsa +radio"])
+    scene, out, _ = run
+    results_json = report_dir(out, scene) / "results.json"
+    report = compare_rerankers.main(results_json, train_conf="tiny", variants=["csa", "gcsa +radio"])
     results = report["results"]
     assert {"none", "aqe", "alpha_qe", "superglobal", "radio_filter", "csa", "gcsa +radio",
             "gcsa +radio (stage 1 only)"} <= set(results)
     assert all(0 <= m["mAP@10"] <= 1 for m in results.values())
     assert report["num_queries"] == 15  # the query_val images of the tiny scene
-    assert (out / "compare" / "tiny.png").stat().st_size > 0
-    with pytest.raises(SystemExit, match="holds 0 files"):
-        compare_rerankers.cli(["--outputs", str(out / "compare")])
+    assert (results_json.parent / "compare" / "tiny.png").stat().st_size > 0
+    with pytest.raises(SystemExit, match="not the results.json"):
+        compare_rerankers.cli(["--results", str(results_json.parent / "compare" / "tiny.png")])
 
 
 def test_bad_scene_dir_exits_with_message(tmp_path):
@@ -133,3 +153,71 @@ def test_bad_scene_dir_exits_with_message(tmp_path):
         lamar_localize.main(["--scene_dir", str(tmp_path), "--outputs", str(tmp_path / "o")])
     with pytest.raises(SystemExit, match="unknown re-ranker"):
         lamar_localize.main(["--scene_dir", str(tmp_path), "--reranker", "magic"])
+
+
+# ---- the step layer: cache by data identity, safe concurrent appends (issue 10) ----
+
+FAST = ["--matcher", "mnn", "--num_loc", "1", *ARGS]
+
+
+def test_scene_edited_in_place_recomputes_side_info_and_results(run, tmp_path):
+    _, out, _ = run
+    scene = scene_copy(run, tmp_path, "tiny-edit")
+    cmd = ["--scene_dir", str(scene), "--outputs", str(out), "--reranker", "radio_filter",
+           "--num_loc", "1", *ARGS]
+    before = lamar_localize.main(cmd)
+    for sid in ("query_val_phone", "query_val_hololens"):  # the queries lose their radio
+        for name in ("wifi.txt", "bt.txt"):
+            (scene / "sessions" / sid / name).unlink(missing_ok=True)
+    after = lamar_localize.main(cmd)
+    assert after["steps"]["side_info"] != before["steps"]["side_info"]
+    assert after["steps"]["features"] == before["steps"]["features"]  # the images did not change
+    assert after["rerankers"]["radio_filter"]["retrieval"] != before["rerankers"]["radio_filter"]["retrieval"]
+
+
+def test_another_scene_in_a_folder_of_the_same_name_shares_nothing(run, tmp_path):
+    scene, out, first = run
+    other = synthetic.generate(tmp_path / "elsewhere" / scene.name, preset="tiny", seed=1)
+    cmd = ["--scene_dir", str(other), "--reranker", "none", "gcsa", *FAST]
+    shared = lamar_localize.main([*cmd, "--outputs", str(out)])
+    fresh = lamar_localize.main([*cmd, "--outputs", str(tmp_path / "fresh")])
+    assert shared == fresh
+    assert not set(shared["steps"].values()) & set(first["steps"].values())
+
+
+def test_one_query_session_after_a_full_run_gets_its_own_labels(run):
+    scene, out, full = run
+    res = lamar_localize.main(["--scene_dir", str(scene), "--outputs", str(out), "--reranker",
+                               "none", "--oracle", "--queries", "query_val_phone", *ARGS])
+    labels = load_labels(out / res["steps"]["labels_val"] / "labels.npz")
+    assert len(labels["query_names"]) == 8
+    assert all(q.startswith("query_val_phone/") for q in labels["query_names"])
+    oracle = res["rerankers"]["oracle"]["localization"]
+    assert set(oracle) == {"phone"} and oracle["phone"] == full["rerankers"]["oracle"]["localization"]["phone"]
+
+
+def test_concurrent_runs_into_one_outputs_lose_no_item(tiny_scene, tmp_path):
+    out = tmp_path / "shared"
+    procs = [subprocess.Popen([sys.executable, "-m", "pipelines.lamar_localize", "--scene_dir",
+                               str(tiny_scene), "--outputs", str(out), "--reranker", name, *FAST],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for name in ("none", "radio_filter")]
+    for proc in procs:
+        _, err = proc.communicate(timeout=900)
+        assert proc.returncode == 0, err[-3000:]
+    pairs = [p for f in out.glob("pairs/*/pairs*.txt") for p in read_pairs(f)]
+    assert len(list(out.glob("pairs/query-*"))) == 2
+    [matches] = out.glob("matches/mnn-*/matches.h5")
+    with h5py.File(matches, "r") as fd:
+        for a, b in pairs:
+            find_pair(fd, a, b)  # KeyError if a run's pair was lost
+    assert len(list_h5_names(next(out.glob("features/*/features.h5")))) == 63  # every image once
+
+
+def test_outputs_are_as_readable_as_the_umask_allows(run):
+    _, out, _ = run
+    mask = os.umask(0)
+    os.umask(mask)
+    for path in out.rglob("*"):
+        want = (0o777 if path.is_dir() else 0o666) & ~mask & 0o444
+        assert stat.S_IMODE(path.stat().st_mode) & want == want, path

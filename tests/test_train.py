@@ -36,6 +36,7 @@ def make_toy(root: Path, labels_fn=None, seed=0, M=240, clusters=24, N=40):
     names = np.array([f"map/raw_data/{i:04d}.jpg" for i in range(M)])
     write_global_descriptors(root / "desc.h5", names, desc)
     np.save(root / "clusters.npy", cl)
+    (root / "side.h5").write_bytes(cl.tobytes())  # stand-in: side_from_clusters reads clusters.npy
     for split, q in (("train", np.arange(2 * M // 3)), ("val", np.arange(2 * M // 3, M))):
         sim = desc[q] @ desc.T
         sim[np.arange(len(q)), q] = -np.inf
@@ -144,6 +145,22 @@ def test_resume_after_interruption_matches_uninterrupted_run(toy, side_from_clus
     assert got["val_metrics"] == ref["val_metrics"]
     assert read_checkpoint(toy / "resumed" / "stage2" / "last.pt")["history"] == \
         read_checkpoint(toy / "ref" / "stage2" / "last.pt")["history"]
+
+
+def test_other_data_in_the_same_output_trains_anew(toy, side_from_clusters):
+    """The checkpoint knows its data: other labels and descriptors are a new training (not the
+    old model, not a resumed stage 1), and --resume refuses them."""
+    conf = {**CONF, "epochs1": 1, "epochs": 1}
+    first = read_checkpoint(_run(toy, toy / "out", conf))
+    other = make_toy(toy / "other", seed=1)
+    with pytest.raises(ValueError, match="other data"):
+        _run(other, toy / "out", conf, resume=True)
+    second = read_checkpoint(_run(other, toy / "out", conf))
+    assert second["data_identity"] != first["data_identity"]
+    assert any(not torch.equal(second["model"][k], first["model"][k]) for k in first["model"])
+    stage1 = read_checkpoint(toy / "out" / "stage1" / "last.pt")
+    assert stage1["data_identity"] == second["data_identity"] and stage1["epoch"] == 1
+    assert second["val_metrics"] == read_checkpoint(_run(other, toy / "fresh", conf))["val_metrics"]
 
 
 def test_visual_only_and_csa_train(toy):

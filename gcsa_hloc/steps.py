@@ -1,0 +1,166 @@
+"""What a pipeline step is: a conf plus the identities of its inputs, and its own output folder.
+
+As LaMAR's tasks do, a step lives in a readable folder, `<root>/<step>/<label>-<key>/`, with a
+`configuration.json` beside its files that says what made them. Unlike LaMAR, the key hashes the
+identity of every input as well as the resolved conf: the identity of a file from outside (a
+scene's images and metadata, a user's checkpoint) is the digest of its content, and that of
+another step's output is that step's own identity. So a changed input recomputes exactly the
+steps that depend on it, and a different scene in a folder of the same name shares nothing.
+Content digests are cached by (size, mtime, inode), so an unchanged file is not read twice.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Iterable
+
+from . import logger
+from .io import atomic_path, clean_temporaries
+
+CONFIGURATION = "configuration.json"
+IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
+CHUNK = 1 << 20
+
+
+def stable_hash(value: Any, length: int = 12) -> str:
+    """Short hash of a JSON-able value, independent of dict order."""
+    text = json.dumps(value, sort_keys=True, default=str)
+    return hashlib.sha1(text.encode()).hexdigest()[:length]
+
+
+class DigestCache:
+    """Content digests (sha1) of files, remembered in a JSON file by path, size, mtime and
+    inode; a file whose stat changed is read again. Concurrent writers may drop each other's
+    entries, which only costs a re-read."""
+
+    def __init__(self, path: Path | str | None):
+        self.path = None if path is None else Path(path)
+        self.entries: dict[str, list] = {}
+        self.changed = False
+        if self.path is not None and self.path.exists():
+            try:
+                self.entries = json.loads(self.path.read_text())
+            except (OSError, ValueError):
+                logger.warning("Ignoring the unreadable digest cache %s.", self.path)
+
+    def digest(self, path: Path | str) -> str:
+        """sha1 hex digest of the file's content."""
+        path = Path(path).resolve()
+        st = path.stat()
+        stamp = [st.st_size, st.st_mtime_ns, st.st_ino]
+        entry = self.entries.get(str(path))
+        if entry is not None and entry[:3] == stamp:
+            return entry[3]
+        sha = hashlib.sha1()
+        with open(path, "rb") as fd:
+            while block := fd.read(CHUNK):
+                sha.update(block)
+        self.entries[str(path)] = [*stamp, sha.hexdigest()]
+        self.changed = True
+        return sha.hexdigest()
+
+    def tree(self, root: Path | str, files: Iterable[Path]) -> str:
+        """Identity of a set of files under `root`: their relative paths and contents."""
+        root = Path(root)
+        listing = sorted((f.relative_to(root).as_posix(), self.digest(f)) for f in files)
+        return stable_hash(listing, 40)
+
+    def save(self) -> None:
+        if self.path is None or not self.changed:
+            return
+        with atomic_path(self.path) as tmp:
+            tmp.write_text(json.dumps(self.entries))
+        self.changed = False
+
+
+def session_files(scene: Path, session_id: str) -> list[Path]:
+    """The metadata files of a LaMAR session (everything but raw_data/): sensors, rigs,
+    trajectories, records, radios, queries and proc/ alignments."""
+    root = Path(scene) / "sessions" / session_id
+    files = []
+    for entry in root.iterdir():
+        if entry.is_file():
+            files.append(entry)
+        elif entry.is_dir() and entry.name != "raw_data":
+            files += [p for p in entry.rglob("*") if p.is_file()]
+    return sorted(files)
+
+
+def image_files(image_dir: Path) -> list[Path]:
+    """Every image file below `image_dir`."""
+    return sorted(p for p in Path(image_dir).rglob("*")
+                  if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+
+
+class Step:
+    """One step's output folder, named by its conf and the identities of its inputs."""
+
+    def __init__(self, root: Path, name: str, label: str, conf: Any, inputs: dict[str, Any]):
+        self.name, self.label, self.conf, self.inputs = name, label, conf, inputs
+        self.key = stable_hash({"step": name, "conf": conf, "inputs": inputs})
+        self.dir = Path(root) / name / f"{label}-{self.key}".replace("/", "-")
+
+    @property
+    def identity(self) -> str:
+        """What downstream steps record as this input."""
+        return f"{self.name}/{self.dir.name}"
+
+    def __truediv__(self, filename: str) -> Path:
+        return self.dir / filename
+
+    def configuration(self) -> dict:
+        return {"step": self.name, "label": self.label, "key": self.key, "conf": self.conf,
+                "inputs": self.inputs}
+
+    @property
+    def done(self) -> bool:
+        """Whether the step finished before with this very conf and these inputs."""
+        path = self / CONFIGURATION
+        try:
+            return json.loads(path.read_text()) == json.loads(
+                json.dumps(self.configuration(), default=str))
+        except (OSError, ValueError):
+            return False
+
+    def begin(self) -> Step:
+        """Create the folder and remove what killed runs left in it."""
+        self.dir.mkdir(parents=True, exist_ok=True)
+        removed = clean_temporaries(self.dir)
+        if removed:
+            logger.info("Removed %d temporary file(s) of interrupted runs in %s.", removed, self.dir)
+        return self
+
+    def finish(self) -> Step:
+        """Record the configuration: the step's outputs are complete."""
+        if self.done:
+            return self
+        with atomic_path(self / CONFIGURATION) as tmp:
+            tmp.write_text(json.dumps(self.configuration(), indent=2, default=str) + "\n")
+        return self
+
+
+class Steps:
+    """The steps of one outputs root, with the digest cache of the files they read."""
+
+    def __init__(self, root: Path | str):
+        self.root = Path(root)
+        self.digests = DigestCache(self.root / ".digests.json")
+
+    def step(self, name: str, label: str, conf: Any, **inputs: Any) -> Step:
+        """The step `name` for this conf and these input identities (its folder is created)."""
+        inputs = {k: (v.identity if isinstance(v, Step) else v) for k, v in inputs.items()}
+        self.digests.save()  # the digests of this step's inputs survive a kill of the step
+        return Step(self.root, name, label, conf, inputs).begin()
+
+    def file(self, path: Path | str | None) -> str | None:
+        """Identity of an outside file (its content), None for None."""
+        return None if path is None else self.digests.digest(path)
+
+    def images(self, image_dir: Path) -> str:
+        """Identity of every image below `image_dir`."""
+        return self.digests.tree(image_dir, image_files(image_dir))
+
+    def session(self, scene: Path, session_id: str) -> str:
+        """Identity of a LaMAR session's metadata (poses, cameras, radios, queries)."""
+        return self.digests.tree(Path(scene) / "sessions", session_files(scene, session_id))

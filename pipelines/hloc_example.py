@@ -1,0 +1,174 @@
+"""hloc's Aachen pipeline on a dataset in hloc's layout, with GCSA pair generation.
+
+Written as hloc's `pipelines/Aachen/pipeline.py` is: extract local and global features, map
+pairs, triangulation with the known poses, then localization pairs, matching and localization.
+Map pairs: the top `--num_map_pairs` by retrieval whose frustums intersect (Aachen takes the
+covisibility of its SIFT model, which a reference model without points lacks).
+The only change from the hloc original is the localization pair generation
+(`pairs_from_retrieval.main(...)` -> `pairs_from_gcsa.main(..., reranker="gcsa", ...)`), plus
+training GCSA on the reference model first (`pipelines.train_from_sfm`). When `hloc` is
+importable its own `extract_features`, `match_features`, `triangulation`, `localize_sfm` and
+`pairs_from_retrieval` run; otherwise ours, with the same signatures. Global descriptors are
+our offline VLAD (hloc's NetVLAD would download weights). Outputs are cached as hloc does:
+features and matches skip what is stored, the triangulated model is built once.
+
+Dataset layout (`python -m gcsa_hloc.hloc_export` writes it from a LaMAR/synthetic scene):
+`images/`, `reference_model/` (posed database images, COLMAP), `queries/queries_with_intrinsics.txt`
+and, for the recall table, `queries/queries_gt.txt` (hloc results format).
+
+    python -m pipelines.hloc_example --dataset datasets/hloc-synth --outputs outputs/hloc-synth \
+        --reranker none gcsa
+"""
+from __future__ import annotations
+
+import argparse
+from functools import partial
+from pathlib import Path
+from typing import Sequence
+
+import pycolmap
+
+from gcsa_hloc import (features, global_features, localize, logger, matching, pairs_from_gcsa,
+                       side_info)
+from gcsa_hloc.evaluate import POSE_THRESHOLDS, pose_errors, pose_recall
+from gcsa_hloc.hloc_export import QUERY_GT, QUERY_LIST, REFERENCE
+from gcsa_hloc.io import read_image_list, write_top_pairs
+from pipelines import train_from_sfm
+
+try:
+    from hloc import (extract_features, localize_sfm, match_features, pairs_from_retrieval,
+                      triangulation)
+
+    HLOC = True
+    extract, match, localize_main = extract_features.main, match_features.main, localize_sfm.main
+    # pycolmap 4: hloc's default verification leaves the two-view config UNDEFINED -> 0 points
+    triangulate = partial(triangulation.main, estimate_two_view_geometries=True)
+    local_confs, matcher_confs = extract_features.confs, match_features.confs
+except ImportError:
+    HLOC = False
+    extract, match, localize_main = features.main, matching.main, localize.main
+    triangulate = localize.triangulate
+    local_confs, matcher_confs = features.confs, matching.confs
+
+
+def estimates_by_name(results: Path, names: Sequence[str]) -> dict:
+    """{query name: cam_to_world} of a results file; hloc's localize_sfm writes basenames (or
+    camera/basename), which are mapped back to the full names they uniquely end with."""
+    poses = localize.read_results(results)
+    suffix = {}
+    for n in names:
+        parts = n.split("/")
+        for k in (1, 2):
+            suffix.setdefault("/".join(parts[-k:]), []).append(n)
+    out = {}
+    for name, pose in poses.items():
+        full = [name] if name in names else suffix.get(name, [])
+        if len(full) == 1:
+            out[full[0]] = pose
+    return out
+
+
+def recall_table(results: Path, gt: dict, label: str) -> dict:
+    """Pose recall per query session (first name component) at LaMAR's thresholds."""
+    est = estimates_by_name(results, list(gt))
+    table = {}
+    for session in sorted({n.split("/")[0] for n in gt}):
+        sub = {n: T for n, T in gt.items() if n.split("/")[0] == session}
+        recall = {k: 100 * v for k, v in pose_recall(*pose_errors(est, sub)).items()}
+        table[session] = {"num_queries": len(sub), **recall}
+        print(f"{label:<14}{session:<22}{len(sub):>4}"
+              + "".join(f"{v:>14.1f}" for v in recall.values()))
+    return table
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    """Run the script; returns {reranker: {num_loc: {session: recall}}}."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--dataset", type=Path, required=True, help="hloc-layout dataset folder")
+    parser.add_argument("--outputs", type=Path, required=True)
+    parser.add_argument("--reranker", nargs="+", default=["gcsa"], choices=["none", "gcsa"])
+    parser.add_argument("--checkpoint", type=Path, help="GCSA checkpoint (skips training)")
+    parser.add_argument("--local_features", default=features.DEFAULT_CONF)
+    parser.add_argument("--matcher", default=matching.DEFAULT_CONF)
+    parser.add_argument("--label_matcher",
+                        help="matcher of the GCSA labels (default: LightGlue on CUDA, else mnn)")
+    parser.add_argument("--train_conf", help="GCSA training conf (default: by size and device)")
+    parser.add_argument("--num_map_pairs", type=int, default=5)
+    parser.add_argument("--num_loc", type=int, nargs="+", default=[10],
+                        help="retrieved images per query (several: one localization each)")
+    parser.add_argument("--num_candidates", type=int, default=100)
+    args = parser.parse_args(argv)
+    try:
+        return run(args)
+    except (ValueError, KeyError, FileNotFoundError) as err:  # FormatError is a ValueError
+        raise SystemExit(f"error: {err.args[0] if err.args else err}") from err
+
+
+def run(args: argparse.Namespace) -> dict:
+    """The script's steps for parsed arguments (module docstring)."""
+    dataset, outputs = args.dataset, args.outputs
+    images = dataset / "images"
+    reference = dataset / REFERENCE  # posed database images, no points (hloc's sfm_empty)
+    queries = dataset / QUERY_LIST
+    for path in (images, reference, queries):
+        if not path.exists():
+            raise FileNotFoundError(f"{path} does not exist: is {dataset} in hloc's layout "
+                                    "(python -m gcsa_hloc.hloc_export)?")
+    outputs.mkdir(parents=True, exist_ok=True)
+    localize.quiet_colmap()
+    feature_conf = local_confs[args.local_features]
+    matcher_conf = matcher_confs[args.matcher]
+    num_loc = sorted(set(args.num_loc))
+    sfm_pairs = outputs / f"pairs-db-retrieval{args.num_map_pairs}.txt"
+    reference_sfm = outputs / f"sfm_{args.local_features}+{args.matcher}"
+
+    db_names = sorted(im.name for im in pycolmap.Reconstruction(reference).images.values())
+    query_names = read_image_list(queries)
+    feature_path = extract(feature_conf, images, outputs, image_list=db_names + query_names)
+    global_descriptors = global_features.main(
+        global_features.DEFAULT_CONF, feature_path, outputs, image_list=db_names + query_names,
+        fit_list=db_names)
+    side = outputs / "side_info.h5"  # database poses: the frustum filter, GCSA's affinities
+    if not side.exists():
+        side_info.main(None, side, db_model=reference)
+
+    pairs_from_gcsa.main(global_descriptors, sfm_pairs, args.num_map_pairs, query_list=db_names,
+                         db_list=db_names, reranker="none", side_info=side,
+                         conf={"frustum_filter": True})
+    sfm_matches = match(matcher_conf, sfm_pairs, feature_conf["output"], outputs)
+    if not (reference_sfm / "points3D.bin").exists():
+        triangulate(reference_sfm, reference, images, sfm_pairs, feature_path, sfm_matches)
+
+    gt = localize.read_results(dataset / QUERY_GT) if (dataset / QUERY_GT).exists() else None
+    print(f"{'re-ranker':<14}{'session':<22}{'#q':>4}" + "".join(
+        f"{f'({d:g}°, {m:g}m)':>14}" for d, m in POSE_THRESHOLDS))
+    report: dict = {}
+    for reranker in args.reranker:
+        loc_pairs = outputs / f"pairs-query-{reranker}{max(num_loc)}.txt"
+        if reranker == "none" and HLOC:  # the hloc original
+            pairs_from_retrieval.main(global_descriptors, loc_pairs, max(num_loc),
+                                      query_prefix="query", db_model=reference_sfm)
+        else:
+            checkpoint = args.checkpoint
+            if reranker == "gcsa" and checkpoint is None:
+                checkpoint = train_from_sfm.main(
+                    reference_sfm, feature_path, global_descriptors, outputs / "gcsa",
+                    side_info_path=side, train_conf=args.train_conf,
+                    matcher=args.label_matcher)["checkpoint"]
+            # the one changed line: pairs_from_retrieval.main -> pairs_from_gcsa.main
+            pairs_from_gcsa.main(global_descriptors, loc_pairs, max(num_loc),
+                                 query_prefix="query", db_model=reference_sfm,
+                                 reranker=reranker, num_candidates=args.num_candidates,
+                                 checkpoint=checkpoint, side_info=side)
+        loc_matches = match(matcher_conf, loc_pairs, feature_conf["output"], outputs)
+        for k, pairs_k in write_top_pairs(loc_pairs, num_loc).items():
+            results = outputs / f"results-{reranker}{k}.txt"
+            localize_main(reference_sfm, queries, pairs_k, feature_path, loc_matches, results)
+            if gt is not None:
+                report.setdefault(reranker, {})[k] = recall_table(results, gt, f"{reranker} top{k}")
+    logger.info("Results in %s.", outputs)
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,175 @@
+"""Train GCSA on an hloc reference model alone: COLMAP model + features + global descriptors
+-> checkpoint (no LaMAR Capture, no radio needed).
+
+    python -m pipelines.train_from_sfm --reference_sfm sfm/ --features feats.h5 \
+        --global_descriptors global.h5 --output outputs/gcsa
+
+Steps, each in its own folder of `--output` keyed by its conf and the content of what it read
+(`gcsa_hloc.steps`: a rerun with the same inputs recomputes nothing, changed inputs recompute):
+1. side information of the database from the model (`side_info.main(None, ..., db_model=)`:
+   poses, headings), unless `--side_info` gives a file (which may add radio / query headings);
+2. database-database labels (`ground_truth.main_from_model`: each model image a training
+   query against its top candidates, its own neighbouring frames excluded; Sampson rule);
+3. a split by query into fit (70 %), select (15 %, model selection) and test (15 %, held out);
+4. `train.main` with the affinities the data supports: `positional-db` always, `radio` only
+   if the side-info file has radio for the database, `heading` only if it has headings of
+   images outside the model (a query compass; model images always have one, queries of an
+   hloc dataset do not). Conf: `lamar` on CUDA, else `tiny` below 100 images, else `cpu`;
+5. prints the test part's mAP@10 without re-ranking (`none`) and with the trained model.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Sequence
+
+import torch
+
+from gcsa_hloc import evaluate, ground_truth, logger, side_info, train
+from gcsa_hloc.io import atomic_path, list_h5_names
+from gcsa_hloc.rerank import get_reranker
+from gcsa_hloc.steps import Steps
+
+SMALL_MAP = 100  # posed images below which the CPU default conf is `tiny`
+TEST_FRACTION = 0.15
+SELECT_FRACTION = 0.15
+
+
+def choose_conf(num_images: int, cuda: bool) -> str:
+    """The paper's `lamar` conf on CUDA; on CPU `tiny` for small maps, else `cpu`."""
+    if cuda:
+        return "lamar"
+    return "tiny" if num_images < SMALL_MAP else "cpu"
+
+
+def supported_affinities(side_path: Path, model_names: Sequence[str]) -> list[str]:
+    """The side affinities a side-info file supports for a model (see the module docstring)."""
+    side = side_info.load_side_info(side_path, list(model_names))
+    if not bool(side.has_pose.all()):
+        raise ValueError(f"{side_path} lacks the pose of some model images: write it with "
+                         "`python -m gcsa_hloc.side_info --db_model <reference_sfm>`.")
+    affinities = ["positional-db"]
+    if bool(side.has_radio.any()):
+        affinities.append("radio")
+    others = sorted(set(list_h5_names(side_path)) - set(model_names))
+    if others and bool(side_info.load_side_info(side_path, others).has_heading.any()):
+        affinities.append("heading")
+    return affinities
+
+
+def main(
+    reference_sfm: Path,
+    features: Path,
+    global_descriptors: Path,
+    output: Path,
+    side_info_path: Path | None = None,
+    train_conf: str | None = None,
+    affinities: Sequence[str] | None = None,
+    num_candidates: int | None = None,
+    matcher: str | None = None,
+    matches: Path | None = None,
+    exclude_frames: int = ground_truth.EXCLUDE_FRAMES,
+    max_queries: int | None = None,
+    seed: int = 0,
+) -> dict:
+    """Train GCSA on the model; returns {checkpoint, side_info, conf, affinities, test mAP@10 of
+    none and gcsa, ...} (also written to `output/result.json`)."""
+    start = time.perf_counter()
+    output = Path(output)
+    names, _, _ = ground_truth.posed_model_images(Path(reference_sfm))
+    steps = Steps(output)  # every file keyed by the content of what it read
+    model_id = steps.digests.tree(reference_sfm, sorted(p for p in Path(reference_sfm).iterdir()
+                                                        if p.is_file()))
+    if side_info_path is None:
+        side = steps.step("side_info", "model", {}, model=model_id)
+        side_path = side / "side_info.h5"
+        if not side.done:
+            side_info.main(None, side_path, db_model=Path(reference_sfm))
+        side.finish()
+    else:
+        side_path = Path(side_info_path)
+    if affinities is None:
+        affinities = supported_affinities(side_path, names)
+    conf_name = train_conf or choose_conf(len(names), torch.cuda.is_available())
+    conf = {**train.CONFS[conf_name], "affinities": list(affinities)}
+    logger.info("Training conf %s with affinities %s (%d model images).", conf_name,
+                conf["affinities"], len(names))
+    if num_candidates is None:
+        num_candidates = max(conf["K"], conf["K1"])
+    label_conf = dict(num_candidates=num_candidates, matcher=matcher, seed=seed,
+                      exclude_frames=exclude_frames, max_queries=max_queries,
+                      test_fraction=TEST_FRACTION, select_fraction=SELECT_FRACTION)
+    labels = steps.step("labels", "model", label_conf, model=model_id,
+                        features=steps.file(features), descriptors=steps.file(global_descriptors),
+                        matches=steps.file(matches))
+    if not labels.done:
+        ground_truth.main_from_model(reference_sfm, global_descriptors, features,
+                                     labels / "labels.npz", num_candidates, max_queries, matcher,
+                                     matches, seed, exclude_frames)
+        ground_truth.split_labels(labels / "labels.npz", labels / "labels-rest.npz",
+                                  labels / "labels-test.npz", TEST_FRACTION, seed)
+        ground_truth.split_labels(labels / "labels-rest.npz", labels / "labels-fit.npz",
+                                  labels / "labels-select.npz",
+                                  SELECT_FRACTION / (1 - TEST_FRACTION), seed)
+    labels.finish()
+    fit, test = labels / "labels-fit.npz", labels / "labels-test.npz"
+    conf = train.fit_to_labels(conf, fit)
+    trained = steps.step("train", f"gcsa-{conf_name}", conf, labels=labels,
+                         descriptors=steps.file(global_descriptors), side=steps.file(side_path))
+    checkpoint = train.main(conf, fit, [labels / "labels-select.npz"], [global_descriptors],
+                            trained.dir, side_info=side_path, method="gcsa",
+                            descriptor_conf={"name": Path(global_descriptors).stem})
+    trained.finish()
+    table, splits = evaluate.load_table([test], [global_descriptors], side_path)
+    metrics = evaluate.compare(table, splits[0], {
+        "none": get_reranker("none"), "gcsa": get_reranker("gcsa", {"device": "cpu"}, checkpoint)})
+    result = dict(checkpoint=str(checkpoint), side_info=str(side_path), conf=conf_name,
+                  affinities=conf["affinities"],
+                  test_queries=int(metrics["none"]["num_queries"]),
+                  map10_none=100 * metrics["none"]["mAP@10"],
+                  map10_gcsa=100 * metrics["gcsa"]["mAP@10"],
+                  seconds=time.perf_counter() - start)
+    print(f"held-out map queries ({result['test_queries']} with a relevant candidate): mAP@10 "
+          f"none {result['map10_none']:.1f} -> gcsa {result['map10_gcsa']:.1f} "
+          f"({result['map10_gcsa'] - result['map10_none']:+.1f}); checkpoint {checkpoint}")
+    with atomic_path(output / "result.json") as tmp:
+        tmp.write_text(json.dumps(result, indent=2) + "\n")
+    return result
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--reference_sfm", type=Path, required=True,
+                        help="COLMAP model with the database poses (binary or text)")
+    parser.add_argument("--features", type=Path, required=True, help="local features h5")
+    parser.add_argument("--global_descriptors", type=Path, required=True, help="global-feats h5")
+    parser.add_argument("--output", type=Path, required=True)
+    parser.add_argument("--side_info", type=Path,
+                        help="side-info file with database poses (and radio / query headings)")
+    parser.add_argument("--train_conf", choices=sorted(train.CONFS),
+                        help="default: lamar on CUDA, else tiny (< 100 images) or cpu")
+    parser.add_argument("--affinities", nargs="*", help="override the supported affinities")
+    parser.add_argument("--num_candidates", type=int, help="labelled candidates per query")
+    parser.add_argument("--matcher", help="label matcher (default: LightGlue on CUDA, else mnn)")
+    parser.add_argument("--matches", type=Path, help="existing matches of the labelled pairs")
+    parser.add_argument("--exclude_frames", type=int, default=ground_truth.EXCLUDE_FRAMES)
+    parser.add_argument("--max_queries", type=int, help="subsample the training queries")
+    parser.add_argument("--seed", type=int, default=0)
+    return parser.parse_args(argv)
+
+
+def cli(argv: Sequence[str] | None = None) -> dict:
+    """Entry point; bad input exits with one line, no traceback."""
+    args = parse_args(argv)
+    try:
+        return main(args.reference_sfm, args.features, args.global_descriptors, args.output,
+                    args.side_info, args.train_conf, args.affinities, args.num_candidates,
+                    args.matcher, args.matches, args.exclude_frames, args.max_queries, args.seed)
+    except (ValueError, KeyError, FileNotFoundError) as err:  # FormatError is a ValueError
+        raise SystemExit(f"error: {err.args[0] if err.args else err}") from err
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,93 @@
+"""End to end: the hloc-style example pipeline on the tiny scene exported to hloc's layout."""
+import shutil
+
+import pytest
+
+from gcsa_hloc import features, hloc_export
+from gcsa_hloc.capture import Capture
+from gcsa_hloc.io import pairs_to_retrieval, read_pairs
+from gcsa_hloc.localize import read_results
+from gcsa_hloc.model import read_checkpoint
+from pipelines import hloc_example
+
+from helpers import shared_features  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def run(tiny_scene, tmp_path_factory):
+    """The pipeline with both pair generations (mnn matching, tiny training conf); the local
+    features come from the session's shared file (same conf), as an hloc rerun would find them."""
+    root = tmp_path_factory.mktemp("hloc-example")
+    dataset = hloc_export.main(tiny_scene, root / "dataset")
+    cap = Capture(tiny_scene)
+    names = [r.name for s in cap.session_ids for r in cap.session(s).images()]
+    shared = shared_features(tmp_path_factory, tiny_scene, names)
+    outputs = root / "outputs"
+    outputs.mkdir()
+    shutil.copy(shared, outputs / f"{features.confs[features.DEFAULT_CONF]['output']}.h5")
+    report = hloc_example.main(
+        ["--dataset", str(dataset), "--outputs", str(outputs), "--reranker", "none", "gcsa",
+         "--matcher", "mnn", "--train_conf", "tiny", "--num_loc", "1", "10"])
+    return dataset, outputs, report
+
+
+def overall(report: dict, reranker: str, k: int, threshold: str = "(5deg, 1m)") -> float:
+    """Recall over all query sessions together."""
+    sessions = report[reranker][k].values()
+    return sum(s[threshold] * s["num_queries"] for s in sessions) / sum(
+        s["num_queries"] for s in sessions)
+
+
+def test_localizes(run):
+    """Measured on the tiny scene (15 queries): top-10 (5 deg, 1 m) recall 73 % with either
+    pair generation, top-1 60 % (none) and 40 % (gcsa, 3 epochs of the tiny conf); top-10
+    (1 deg, 10 cm) 60-67 %. A broken map, matching or localization gives ~0."""
+    dataset, outputs, report = run
+    assert set(report) == {"none", "gcsa"}
+    for reranker in ("none", "gcsa"):
+        assert set(report[reranker]) == {1, 10}
+        assert set(report[reranker][10]) == {"query_val_hololens", "query_val_phone"}
+        assert overall(report, reranker, 10) >= 60.0, report[reranker]
+        assert overall(report, reranker, 1) >= 30.0, report[reranker]
+        assert overall(report, reranker, 10, "(1deg, 0.1m)") >= 40.0, report[reranker]
+        results = read_results(outputs / f"results-{reranker}10.txt")
+        assert set(results) <= set(read_results(dataset / hloc_export.QUERY_GT))
+
+
+def test_pairs_and_checkpoint(run):
+    dataset, outputs, _ = run
+    none = pairs_to_retrieval(read_pairs(outputs / "pairs-query-none10.txt"))
+    gcsa = pairs_to_retrieval(read_pairs(outputs / "pairs-query-gcsa10.txt"))
+    gt = read_results(dataset / hloc_export.QUERY_GT)
+    assert set(none) == set(gcsa) == set(gt)
+    assert all(len(v) == 10 for v in none.values())
+    assert none != gcsa  # the re-ranker changed some lists
+    top1 = pairs_to_retrieval(read_pairs(outputs / "pairs-query-gcsa10-top1.txt"))
+    assert top1 == {q: v[:1] for q, v in gcsa.items()}
+    ckpt = list((outputs / "gcsa").glob("train/gcsa-*/gcsa.pt"))
+    assert len(ckpt) == 1
+    assert read_checkpoint(ckpt[0])["affinity"] == ["positional-db"]  # no radio, no compass
+
+
+def test_bad_dataset_is_one_line(tmp_path):
+    with pytest.raises(SystemExit, match="^error: .*hloc's layout"):
+        hloc_example.main(["--dataset", str(tmp_path), "--outputs", str(tmp_path / "o")])
+
+
+def test_affinities_follow_the_side_information(tiny_scene, tmp_path):
+    """positional-db from the model alone; radio only from a capture's radio; heading only
+    where query images (outside the model) have one."""
+    from gcsa_hloc import side_info
+    from gcsa_hloc.ground_truth import posed_model_images
+    from pipelines.train_from_sfm import choose_conf, supported_affinities
+
+    model = hloc_export.main(tiny_scene, tmp_path / "dataset") / hloc_export.REFERENCE
+    names, _, _ = posed_model_images(model)
+    poses_only = side_info.main(None, tmp_path / "a.h5", db_model=model)
+    assert supported_affinities(poses_only, names) == ["positional-db"]
+    radio = side_info.main(tiny_scene, tmp_path / "b.h5")
+    assert supported_affinities(radio, names) == ["positional-db", "radio"]
+    compass = side_info.main(tiny_scene, tmp_path / "c.h5", query_poses="gt")
+    assert supported_affinities(compass, names) == ["positional-db", "radio", "heading"]
+    assert (choose_conf(48, False), choose_conf(360, False), choose_conf(48, True)) == (
+        "tiny", "cpu", "lamar")
