@@ -191,8 +191,10 @@ def candidates_by_name(
     N = min(num_candidates, fewest valid candidates of any query). Any hloc global descriptor
     file works (negative similarities are kept).
     """
-    _, qdesc = read_global_descriptors(global_descriptors, qnames)
-    _, ddesc = read_global_descriptors(global_descriptors, dnames)
+    names = list(dict.fromkeys([*qnames, *dnames]))  # one read (and listing) of the files
+    _, desc = read_global_descriptors(global_descriptors, names)
+    row = {n: i for i, n in enumerate(names)}
+    qdesc, ddesc = desc[[row[n] for n in qnames]], desc[[row[n] for n in dnames]]
     sim, idx = topk_similar(torch.from_numpy(qdesc), torch.from_numpy(ddesc), num_candidates,
                             invalid=combine_masks(name_mask(qnames, dnames), invalid),
                             min_score=None)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import glob
 import os
 import secrets
 import shutil
@@ -51,9 +52,11 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
 
     The temporary is not created here: the writer creates it (a file or a folder), so it gets
     the umask's permissions as any file would. A folder replaces an existing folder at `path`.
+    Temporaries that killed writers left for the same `path` are removed first.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    clean_temporaries(path.parent, path.name)
     tmp = temporary_path(path)
     try:
         yield tmp
@@ -77,13 +80,14 @@ def _writer_alive(host: str, pid: int) -> bool:
     return True
 
 
-def clean_temporaries(folder: Path | str) -> int:
-    """Remove the temporaries of `atomic_path` in `folder` whose writer is gone (a killed
-    run); returns how many. Those of live writers, and of other hosts, are left alone."""
+def clean_temporaries(folder: Path | str, name: str | None = None) -> int:
+    """Remove the temporaries of `atomic_path` in `folder` (of the file `name` only, if given)
+    whose writer is gone (a killed run); returns how many. Those of live writers, and of other
+    hosts, are left alone."""
     folder, removed = Path(folder), 0
     if not folder.is_dir():
         return 0
-    for tmp in folder.glob(f".*{TMP_SUFFIX}"):
+    for tmp in folder.glob(f".{glob.escape(name) + '.' if name else ''}*{TMP_SUFFIX}"):
         parts = tmp.name[: -len(TMP_SUFFIX)].rsplit(".", 3)
         if len(parts) != 4 or not parts[2].isdigit():
             continue

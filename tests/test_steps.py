@@ -154,3 +154,16 @@ def test_step_finish_is_idempotent(tmp_path):
     mtime = (step / "configuration.json").stat().st_mtime_ns
     step.finish()
     assert (step / "configuration.json").stat().st_mtime_ns == mtime
+
+
+def test_an_atomic_write_removes_what_a_killed_writer_of_the_same_file_left(tmp_path):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / f".a.txt.{socket.gethostname()}.{dead.pid}.0000abcd.tmp"
+    other = tmp_path / f".b.txt.{socket.gethostname()}.{dead.pid}.0000abcd.tmp"
+    stale.write_text("half")
+    other.write_text("half")
+    with atomic_path(tmp_path / "a.txt") as tmp:
+        tmp.write_text("whole")
+    assert not stale.exists() and other.exists()  # only the same file's leftovers
+    assert (tmp_path / "a.txt").read_text() == "whole"
