@@ -6,7 +6,8 @@ hloc-style module talking through hloc/LaMAR files:
 features + global descriptors -> side information -> map-map pairs (top 100 ∩ frustums, 20 m)
 -> matching -> triangulation with the known map poses -> ground-truth labels + two-stage training
 (unless `--checkpoint`) -> per re-ranker: query pairs (top `--num_candidates` re-ranked), matching,
-pycolmap localization with the top 1 and top 10 -> recall table, JSON, LaMAR poses, PNG.
+pycolmap localization with the top 1 and top 10 -> recall table, JSON, LaMAR poses, PNGs
+(recall curves; unless `--no_pictures`, re-ranking examples, matches and floor maps).
 
 Every step has its own folder in `--outputs` (`<step>/<label>-<key>/`, see gcsa_hloc.steps),
 keyed by its conf and by the identity of what it reads: the content of the scene's images and
@@ -35,6 +36,7 @@ from gcsa_hloc import (
     side_info,
     synthetic,
     train,
+    visualization,
 )
 from gcsa_hloc.capture import Capture, ImageRecord, reconstruction_from_images
 from gcsa_hloc.evaluate import load_labels, pose_errors, pose_recall, ranked_relevance, retrieval_metrics
@@ -136,6 +138,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--oracle", action="store_true",
                         help="also localize with pairs from the true poses (checks localization)")
     parser.add_argument("--json", type=Path, help="results JSON (default: in the outputs folder)")
+    parser.add_argument("--no_pictures", action="store_true",
+                        help="skip the example, matches and floor-map PNGs beside the JSON")
     return parser.parse_args(argv)
 
 
@@ -461,6 +465,16 @@ def run(args: argparse.Namespace) -> dict:
     report.write_json(json_path, results)
     if errors:
         report.plot_recall_curves(json_path.with_suffix(".png"), errors)
+    if errors and not args.no_pictures:
+        k = min(args.num_loc)
+        with r.timer("pictures"):
+            visualization.write_pictures(
+                json_path.parent, r.scene, r.map_images,
+                [q for sid in r.evaluated for q in r.queries[sid]],
+                {n: s / "pairs.txt" for n, s in rankings.items()},
+                {n: s / "results.txt" for (n, top), s in localized.items() if top == k}, labels,
+                reconstruction, feats / "features.h5", matches / "matches.h5",
+                glob / "global-feats.h5", k)
     print(report.format_table(results))
     print(r.timer.summary())
     logger.info("Results in %s.", json_path)
