@@ -510,9 +510,12 @@ def cli(argv: Sequence[str] | None = None) -> Path:
     if desc_conf is not None:
         is_json = desc_conf.lstrip().startswith("{")
         desc_conf = json.loads(desc_conf) if is_json else {"name": desc_conf}
-    return main(conf_from_args(args), args.train, args.val, args.global_descriptors, args.output,
-                args.side_info, args.method, desc_conf, args.stage1_checkpoint, args.device,
-                args.overwrite, args.resume)
+    try:
+        return main(conf_from_args(args), args.train, args.val, args.global_descriptors,
+                    args.output, args.side_info, args.method, desc_conf, args.stage1_checkpoint,
+                    args.device, args.overwrite, args.resume)
+    except (ValueError, FileNotFoundError) as err:  # e.g. --resume onto other data
+        raise SystemExit(f"error: {err}") from err
 
 
 if __name__ == "__main__":

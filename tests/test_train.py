@@ -155,6 +155,11 @@ def test_other_data_in_the_same_output_trains_anew(toy, side_from_clusters):
     other = make_toy(toy / "other", seed=1)
     with pytest.raises(ValueError, match="other data"):
         _run(other, toy / "out", conf, resume=True)
+    with pytest.raises(SystemExit, match="^error: .*other data.*drop --resume"):  # the CLI: one line
+        train.cli(["--train", str(other / "train.npz"), "--val", str(other / "val.npz"),
+                   "--global_descriptors", str(other / "desc.h5"), "--output", str(toy / "out"),
+                   "--conf", "cpu", "--affinities", "--K1", "15", "--K", "15", "--L", "15",
+                   "--device", "cpu", "--resume"])
     second = read_checkpoint(_run(other, toy / "out", conf))
     assert second["data_identity"] != first["data_identity"]
     assert any(not torch.equal(second["model"][k], first["model"][k]) for k in first["model"])
