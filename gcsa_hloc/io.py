@@ -23,9 +23,7 @@ from typing import Iterable, Iterator, Sequence
 import h5py
 import numpy as np
 
-
-class FormatError(ValueError):
-    """An input file does not follow the expected format; the message names file and line."""
+from .errors import FormatError, MissingInputError, UserError
 
 
 TMP_SUFFIX = ".tmp"
@@ -65,6 +63,15 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
         os.replace(tmp, path)
     finally:
         _remove(tmp)
+
+
+@contextlib.contextmanager
+def atomic_paths(*paths: Path | str) -> Iterator[list[Path]]:
+    """`atomic_path` for several outputs that belong together (pairs and their scores): all
+    are renamed into place only once every one was written, so none is left without the others.
+    """
+    with contextlib.ExitStack() as stack:
+        yield [stack.enter_context(atomic_path(p)) for p in paths]
 
 
 def _writer_alive(host: str, pid: int) -> bool:
@@ -262,8 +269,19 @@ def opened_h5(h5: Path | str | h5py.File) -> Iterator[h5py.File]:
     under a shared `locked`, so that no appender writes to it meanwhile."""
     if isinstance(h5, h5py.File):
         yield h5
-    else:
-        with locked(h5, shared=True), h5py.File(str(h5), "r", libver="latest") as fd:
+        return
+    path = Path(h5)
+    if not path.exists():
+        raise MissingInputError(f"{path} does not exist.")
+    if not path.is_file():
+        raise UserError(f"{path} is not a file but a folder.")
+    with locked(path, shared=True):
+        try:
+            fd = h5py.File(str(path), "r", libver="latest")
+        except OSError as err:
+            raise FormatError(f"{path} is not a readable HDF5 file (truncated or another "
+                              f"format?): {str(err).splitlines()[0]}") from err
+        with fd:
             yield fd
 
 

@@ -6,6 +6,7 @@ import pycolmap
 
 from gcsa_hloc import features
 
+PIPELINE_ARGS = ["--train_conf", "tiny", "--num_label_candidates", "16", "--num_pairs_map", "5"]
 CAMERA = pycolmap.Camera(model="PINHOLE", width=320, height=240, params=[260, 255, 161.3, 118.7])
 
 

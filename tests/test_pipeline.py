@@ -18,17 +18,14 @@ from gcsa_hloc.model import GCSA, save_checkpoint
 from gcsa_hloc.rerank import RERANKERS
 from pipelines import compare_rerankers, lamar_localize
 
-ARGS = ["--train_conf", "tiny", "--num_label_candidates", "16",
-        "--num_pairs_map", "5"]
+from helpers import PIPELINE_ARGS
+
+ARGS = PIPELINE_ARGS
 
 
 @pytest.fixture(scope="module")
-def run(tiny_scene, tmp_path_factory):
-    out = tmp_path_factory.mktemp("outputs")
-    results = lamar_localize.main(
-        ["--scene_dir", str(tiny_scene), "--outputs", str(out), "--reranker", "all", "--oracle",
-         *ARGS])
-    return tiny_scene, out, results
+def run(tiny_run):
+    return tiny_run
 
 
 def report_dir(out, scene):

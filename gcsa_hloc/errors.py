@@ -1,0 +1,149 @@
+"""One error discipline for the package: user errors are `UserError`s, and every command line
+entry point is wrapped in `command`, which turns them into one `error: ...` line.
+
+A user error is a problem with what the user gave (a flag's value, a path, a file's content, a
+name); its message names the flag, file, line or image, so that no traceback is needed. The
+subclasses also derive from the builtin type a Python caller would expect (ValueError,
+FileNotFoundError, KeyError), so library code that catches those keeps working.
+"""
+from __future__ import annotations
+
+import errno
+import functools
+import logging
+import sys
+from pathlib import Path
+from typing import Any, Callable, Sequence, TypeVar
+
+logger = logging.getLogger(__name__.split(".")[0])
+
+T = TypeVar("T")
+
+EXIT_USER_ERROR = 1  # argparse's own usage errors exit with 2
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as shells report it
+INTERRUPTED = ("interrupted: every output written so far is complete; run the same command "
+               "again to resume")
+# OS errors that come from the user's environment (full disk, rights, a folder where a file
+# belongs), not from a bug: reported in one line, naming the file.
+ENVIRONMENT_ERRNOS = {
+    errno.ENOSPC, errno.EDQUOT, errno.EACCES, errno.EPERM, errno.EROFS, errno.EISDIR,
+    errno.ENOTDIR, errno.ENOENT, errno.EEXIST, errno.ENAMETOOLONG, errno.EFBIG, errno.EIO,
+}
+
+
+class UserError(ValueError):
+    """Bad input from the user; the message names the offending flag, file, line or image."""
+
+
+class FormatError(UserError):
+    """An input file does not follow the expected format; the message names file and line."""
+
+
+class MissingInputError(UserError, FileNotFoundError):
+    """An input file or folder does not exist."""
+
+
+class UnknownNameError(UserError, KeyError):
+    """A name (session, sensor, conf, image, re-ranker) that the input does not define."""
+
+    def __str__(self) -> str:  # KeyError's str() would quote the whole message
+        return str(self.args[0]) if self.args else ""
+
+
+def message(err: BaseException) -> str:
+    """The one-line text of an error for `error: ...`."""
+    if isinstance(err, OSError) and err.strerror and not isinstance(err, UserError):
+        where = err.filename if err.filename is not None else ""
+        return f"{where}: {err.strerror}" if where else err.strerror
+    text = str(err.args[0]) if len(err.args) == 1 else str(err)
+    return text.strip().splitlines()[0] if text.strip() else type(err).__name__
+
+
+def is_user_error(err: BaseException) -> bool:
+    """Whether `err` is the user's (bad input or environment) rather than a bug."""
+    return isinstance(err, UserError) or (
+        isinstance(err, OSError) and err.errno in ENVIRONMENT_ERRNOS)
+
+
+def command(main: Callable[..., T]) -> Callable[..., T]:
+    """Wrap a CLI entry point: a user error exits 1 with one `error: ...` line on stderr,
+    Ctrl-C exits 130 with one line saying that a re-run resumes. Bugs keep their traceback.
+
+    The exits are `SystemExit`s, so that tests can call the entry point in process."""
+
+    @functools.wraps(main)
+    def run(*args: Any, **kwargs: Any) -> T:
+        try:
+            return main(*args, **kwargs)
+        except KeyboardInterrupt:
+            print(INTERRUPTED, file=sys.stderr)
+            raise SystemExit(EXIT_INTERRUPTED) from None
+        except Exception as err:  # noqa: BLE001 - re-raised unless it is the user's
+            if not is_user_error(err):
+                raise
+            logger.debug("Stopped by a user error.", exc_info=True)
+            raise SystemExit(f"error: {message(err)}") from err
+
+    return run
+
+
+def positive(flag: str, value: float | int | None, zero: bool = False) -> None:
+    """Refuse a count or size that is not > 0 (>= 0 with `zero`); None passes (not given)."""
+    if value is None:
+        return
+    if value < 0 or (value == 0 and not zero):
+        raise UserError(f"{flag} must be {'>= 0' if zero else '> 0'}, not {value}.")
+
+
+def existing_file(flag: str, path: Path | str | None) -> None:
+    """Refuse an input path that is missing or not a file; None passes (not given)."""
+    if path is None:
+        return
+    path = Path(path)
+    if not path.exists():
+        raise MissingInputError(f"{flag}: {path} does not exist.")
+    if not path.is_file():
+        raise UserError(f"{flag}: {path} is not a file.")
+
+
+def existing_dir(flag: str, path: Path | str | None) -> None:
+    """Refuse an input folder that is missing or not a folder; None passes (not given)."""
+    if path is None:
+        return
+    path = Path(path)
+    if not path.exists():
+        raise MissingInputError(f"{flag}: {path} does not exist.")
+    if not path.is_dir():
+        raise UserError(f"{flag}: {path} is not a folder.")
+
+
+def output_file(flag: str, path: Path | str | None, inputs: Sequence[Path | str | None] = ()
+                ) -> None:
+    """Refuse an output file path that is a folder, lies under a file, or is one of `inputs`
+    (writing there would replace an input)."""
+    if path is None:
+        return
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{flag}: {path} is a folder, not a file.")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise UserError(f"{flag}: {parent} is a file, not a folder.")
+            break
+    for other in inputs:
+        if other is not None and Path(other).exists() and path.exists() \
+                and Path(other).resolve() == path.resolve():
+            raise UserError(f"{flag}: {path} is also an input; writing it would replace it.")
+
+
+def output_dir(flag: str, path: Path | str | None) -> None:
+    """Refuse an output folder path that is an existing file (or lies under one)."""
+    if path is None:
+        return
+    path = Path(path)
+    for p in (path, *path.parents):
+        if p.exists():
+            if not p.is_dir():
+                raise UserError(f"{flag}: {p} is a file, not a folder.")
+            break
