@@ -4,7 +4,8 @@ Names as in the GCSA checkpoints: "positional-db" (FoV sector overlap of databas
 (B, N, N)), "radio" (with the query, (B, 1+N, 1+N)), "radio-db" ((B, N, N)), "heading" (with the
 query). The visual affinity is computed inside the model. An image lacking the information
 (no pose, no radio measurement, no heading) gets an all-zero row and column: a constant that
-cannot help, and no crash.
+cannot help, and no crash. A scene without any radio (an empty radio vocabulary) thus gets
+all-zero radio affinities.
 """
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
+from .errors import UnknownNameError, UserError
 from .geometry import camera_heading, fov_overlap_views
 
 AFFINITIES = ("positional-db", "radio", "radio-db", "heading")
@@ -32,10 +34,35 @@ DEFAULT_CONF = dict(
 
 
 def check_names(names: Sequence[str]) -> None:
-    """ValueError for affinity names this package cannot compute."""
+    """UnknownNameError (a KeyError) for affinity names this package cannot compute."""
     unknown = [n for n in names if n not in AFFINITIES]
     if unknown:
-        raise ValueError(f"Unknown affinities {unknown}; known: {list(AFFINITIES)}.")
+        raise UnknownNameError(f"Unknown affinities {unknown}; known: {list(AFFINITIES)}.")
+
+
+def check_conf(conf: dict) -> None:
+    """UnknownNameError for an option not in DEFAULT_CONF, UserError for a value out of range;
+    both name the option."""
+    unknown = sorted(set(conf) - set(DEFAULT_CONF))
+    if unknown:
+        raise UnknownNameError(
+            f"Unknown affinity option(s) {unknown}; options: {sorted(DEFAULT_CONF)}.")
+    checks = {
+        "radius": (lambda v: v > 0, "a number > 0"),
+        "angle_deg": (lambda v: 0 < v < 180, "a number in (0, 180)"),
+        "max_dz": (lambda v: v >= 0, "null or a number >= 0"),
+        "radio_beta": (lambda v: v > 0, "a number > 0"),
+    }
+    for key, (valid, what) in checks.items():
+        value = conf.get(key, DEFAULT_CONF[key])
+        if value is None and key == "max_dz":
+            continue
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if not (number and math.isfinite(value) and valid(value)):
+            raise UserError(f"Affinity option {key!r} must be {what}, not {value!r}.")
+    for key in ("early_out_defect", "mirror_defect"):
+        if not isinstance(conf.get(key, False), bool):
+            raise UserError(f"Affinity option {key!r} must be true or false, not {conf[key]!r}.")
 
 
 def positional_db(cam_to_world: Tensor, has_pose: Tensor, conf: dict | None = None) -> Tensor:
@@ -75,10 +102,12 @@ def positional_db(cam_to_world: Tensor, has_pose: Tensor, conf: dict | None = No
 def radio_affinity(radio: Tensor, has_radio: Tensor, beta: float = 2.5e-4) -> Tensor:
     """s = 1 - beta * ||delta_i - delta_j|| (B, n, n) of radio descriptors (B, n, V).
 
-    Distances in float64 (exact 1 for identical descriptors); rows/columns without radio are 0.
+    Distances in float64 (exact 1 for identical descriptors); rows/columns without radio are 0,
+    and so is everything for an empty vocabulary (V = 0, a scene without radio).
     """
     x = radio.to(torch.float64)
-    x = x - x.amax(dim=(1, 2), keepdim=True).clamp(min=0)  # smaller norms, less cancellation
+    if x.shape[-1]:
+        x = x - x.amax(dim=(1, 2), keepdim=True).clamp(min=0)  # smaller norms, less cancellation
     sq = (x * x).sum(-1)
     d2 = sq[:, :, None] + sq[:, None, :] - 2 * x @ x.transpose(1, 2)
     s = 1 - beta * d2.clamp(min=0).sqrt()

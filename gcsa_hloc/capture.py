@@ -21,8 +21,10 @@ import numpy as np
 import pycolmap
 
 from . import logger
+from .errors import (
+    FormatError, MissingInputError, UnknownNameError, UserError, command, existing_dir,
+)
 from .geometry import invert_pose, qvec_to_rotmat
-from .io import FormatError
 
 CAMERA_SENSOR_TYPES = ("camera", "depth")
 # Number of parameters of every camera model pycolmap knows (the COLMAP models of the spec).
@@ -40,9 +42,16 @@ DEFAULT_WIFI_FREQ_MHZ = 2400.0  # used for unknown (-1) WiFi frequencies and for
 
 
 def _data_lines(path: Path) -> Iterator[tuple[int, str]]:
-    """(line number, stripped line) of every line that is neither blank nor a `#` comment."""
-    with open(path, "r", encoding="utf-8-sig") as fd:
-        for lineno, line in enumerate(fd, 1):
+    """(line number, stripped line) of every line that is neither blank nor a `#` comment;
+    FormatError naming file and line where the file is not UTF-8 text."""
+    with open(path, "rb") as fd:
+        for lineno, raw in enumerate(fd, 1):
+            try:
+                line = raw.decode("utf-8-sig" if lineno == 1 else "utf-8")
+            except UnicodeDecodeError:
+                line = "\0"
+            if "\0" in line:
+                raise FormatError(f"{path}:{lineno}: not a UTF-8 text file (binary data)")
             line = line.strip()
             if line and not line.startswith("#"):
                 yield lineno, line
@@ -114,6 +123,8 @@ def camera_from_params(params: Sequence[str]) -> pycolmap.Camera:
         )
     if not (width.isdigit() and height.isdigit()):
         raise ValueError(f"expected integer width and height, got {width!r}, {height!r}")
+    if int(width) == 0 or int(height) == 0:
+        raise ValueError(f"expected a width and height > 0, got {width}, {height}")
     expected = CAMERA_MODEL_NUM_PARAMS[model]
     if len(values) != expected:
         raise ValueError(f"expected {expected} parameters for model {model}, got {len(values)}")
@@ -123,7 +134,11 @@ def camera_from_params(params: Sequence[str]) -> pycolmap.Camera:
         raise ValueError(f"expected numeric camera parameters, got {values}") from None
     if not all(map(math.isfinite, floats)):
         raise ValueError(f"expected finite camera parameters, got {values}")
-    return new_camera(model, int(width), int(height), floats)
+    camera = new_camera(model, int(width), int(height), floats)
+    focal = [floats[i] for i in camera.focal_length_idxs()]
+    if min(focal) <= 0:
+        raise ValueError(f"expected focal lengths > 0, got {focal}")
+    return camera
 
 
 def new_camera(
@@ -321,7 +336,7 @@ def read_images(
                 f"{path}:{lineno}: duplicate key {key} (first on line {first_line[key]})"
             )
         if check_files and not os.path.isfile(os.path.join(raw_dir, image_path)):
-            raise FileNotFoundError(
+            raise MissingInputError(
                 f"{path}:{lineno}: image file {raw_dir / image_path} does not exist"
             )
         images[key] = image_path
@@ -445,11 +460,26 @@ def _radios(
     )
 
 
-def read_wifi(path: Path) -> RadioMeasurements:
+def _check_radio_sensor(path: Path, lineno: int, sensor_id: str,
+                        subsessions: set[str] | None) -> None:
+    """FormatError if a radio sensor id names no subsession of the session: its measurements
+    would match no image. LaMAR allows radio sensors missing from sensors.txt, so the id is
+    checked by its `<subsession>/` prefix only."""
+    if subsessions is not None and subsession_of(sensor_id) not in subsessions:
+        known = sorted(subsessions)
+        raise FormatError(
+            f"{path}:{lineno}: radio sensor {sensor_id!r} belongs to no subsession of the "
+            f"session (expected '<subsession>/<id>' with a subsession of proc/subsessions.txt "
+            f"or sensors.txt: {known[:3]}{' ...' if len(known) > 3 else ''})"
+        )
+
+
+def read_wifi(path: Path, subsessions: set[str] | None = None) -> RadioMeasurements:
     """wifi.txt: `ts, sensor_id, mac, freq_khz, rssi, name, scan_start_us, scan_end_us`.
 
     SSIDs may contain commas: a line with more than 8 fields has the 5 first and 2 last as
     columns and the rest as name. Lines may stop after the RSSI (name and scan times default).
+    With `subsessions`, every sensor id must belong to one of them.
     """
     rows, linenos = [], []
     for lineno, line in _data_lines(path):
@@ -459,6 +489,7 @@ def read_wifi(path: Path) -> RadioMeasurements:
                 f"{path}:{lineno}: expected 'timestamp, sensor_id, mac_addr, frequency_khz, "
                 f"rssi_dbm[, name, scan_time_start_us, scan_time_end_us]', got {line!r}"
             )
+        _check_radio_sensor(path, lineno, fields[1], subsessions)
         if len(fields) > 8:
             name = ",".join(line.split(",")[5:-2]).strip()
             fields = fields[:5] + [name] + fields[-2:]
@@ -468,8 +499,9 @@ def read_wifi(path: Path) -> RadioMeasurements:
     return _radios(path, "wifi", rows, linenos, rssi_col=4, freq_col=3, scan_cols=(6, 7))
 
 
-def read_bt(path: Path) -> RadioMeasurements:
-    """bt.txt: `timestamp, sensor_id, id, rssi_dbm[, name]` (the name may contain commas)."""
+def read_bt(path: Path, subsessions: set[str] | None = None) -> RadioMeasurements:
+    """bt.txt: `timestamp, sensor_id, id, rssi_dbm[, name]` (the name may contain commas).
+    With `subsessions`, every sensor id must belong to one of them."""
     rows, linenos = [], []
     for lineno, line in _data_lines(path):
         fields = _fields(line)
@@ -478,6 +510,7 @@ def read_bt(path: Path) -> RadioMeasurements:
                 f"{path}:{lineno}: expected 'timestamp, sensor_id, id, rssi_dbm[, name]', "
                 f"got {line!r}"
             )
+        _check_radio_sensor(path, lineno, fields[1], subsessions)
         name = line.split(",", 4)[4].strip() if len(fields) > 4 else ""
         rows.append(fields[:4] + [name])
         linenos.append(lineno)
@@ -629,6 +662,12 @@ class Session:
         path = self._file("proc/subsessions.txt")
         return read_subsessions(path) if path.is_file() else []
 
+    def known_subsessions(self) -> set[str]:
+        """Subsessions of proc/subsessions.txt and of the sensor and rig ids ("" for ids
+        without a `<subsession>/` prefix)."""
+        ids = [*self.sensors, *self.rigs]
+        return set(self.subsessions) | {subsession_of(i) for i in ids}
+
     def _cameras_at(self, ts: int, device: str) -> list[str]:
         """Cameras with an image at `ts` for a camera or rig id (a rig may be partial)."""
         if device in self.rigs:
@@ -711,10 +750,10 @@ class Session:
 
     @cached_property
     def _radios(self) -> RadioMeasurements:
-        parts = []
+        parts, subsessions = [], self.known_subsessions()
         for name, reader in (("wifi.txt", read_wifi), ("bt.txt", read_bt)):
             if self._file(name).is_file():
-                parts.append(reader(self._file(name)))
+                parts.append(reader(self._file(name), subsessions))
         radios = RadioMeasurements.concatenate(parts)
         order = np.lexsort((radios.timestamp, radios.subsession))
         return radios.subset(order)
@@ -733,6 +772,8 @@ class Capture:
     def __init__(self, root: Path):
         self.root = Path(root)
         self.sessions_dir = self.root / "sessions"
+        if not self.root.exists():
+            raise MissingInputError(f"LaMAR scene {self.root} does not exist.")
         if not self.sessions_dir.is_dir():
             raise FormatError(
                 f"{self.root} is not a LaMAR scene: it has no sessions/ folder "
@@ -747,9 +788,11 @@ class Capture:
         return f"Capture({str(self.root)!r}, sessions={self.session_ids})"
 
     def session(self, sid: str) -> Session:
-        """The session `sid`; KeyError naming the available ones if it does not exist."""
+        """The session `sid`; UnknownNameError (a KeyError) naming the available ones if it
+        does not exist."""
         if sid not in self.session_ids:
-            raise KeyError(f"No session {sid!r} in {self.sessions_dir}, found {self.session_ids}")
+            raise UnknownNameError(
+                f"No session {sid!r} in {self.sessions_dir}; available: {self.session_ids}")
         if sid not in self._sessions:
             self._sessions[sid] = Session(self.sessions_dir / sid, sid)
         return self._sessions[sid]
@@ -764,7 +807,7 @@ def reconstruction_from_images(records: Sequence[ImageRecord]) -> pycolmap.Recon
     camera_ids: dict[tuple, int] = {}
     for image_id, r in enumerate(records, 1):
         if r.cam_to_world is None:
-            raise ValueError(f"Image {r.name} has no known pose (cam_to_world is None).")
+            raise UserError(f"Image {r.name} has no known pose (cam_to_world is None).")
         cam = r.camera
         key = (cam.model_name, cam.width, cam.height, tuple(np.asarray(cam.params).tolist()))
         if key not in camera_ids:
@@ -781,9 +824,10 @@ def reconstruction_from_images(records: Sequence[ImageRecord]) -> pycolmap.Recon
 def main(scene: Path, sessions: Sequence[str] | None = None) -> dict[str, dict[str, int]]:
     """Parse every file of the given sessions of a scene (all by default) and log a summary."""
     capture = Capture(scene)
+    selected = [capture.session(sid) for sid in sessions or capture.session_ids]  # names first
     summary = {}
-    for sid in sessions or capture.session_ids:
-        s = capture.session(sid)
+    for s in selected:
+        sid = s.id
         images = s.images()
         summary[sid] = {
             "images": len(images),
@@ -797,12 +841,16 @@ def main(scene: Path, sessions: Sequence[str] | None = None) -> dict[str, dict[s
     return summary
 
 
-if __name__ == "__main__":
+@command
+def cli(argv: Sequence[str] | None = None) -> None:
+    """Command line entry point: `python -m gcsa_hloc.capture --scene DIR [--sessions ...]`."""
     parser = argparse.ArgumentParser(description="Check and summarise a LaMAR Capture scene.")
     parser.add_argument("--scene", type=Path, required=True, help="folder holding sessions/")
     parser.add_argument("--sessions", nargs="+", help="session ids (default: all)")
-    args = parser.parse_args()
-    try:
-        main(args.scene, args.sessions)
-    except (FormatError, FileNotFoundError, KeyError) as e:
-        raise SystemExit(f"error: {e}") from e
+    args = parser.parse_args(argv)
+    existing_dir("--scene", args.scene)
+    main(args.scene, args.sessions)
+
+
+if __name__ == "__main__":
+    cli()

@@ -8,12 +8,13 @@ FileNotFoundError, KeyError), so library code that catches those keeps working.
 """
 from __future__ import annotations
 
+import contextlib
 import errno
 import functools
 import logging
 import sys
 from pathlib import Path
-from typing import Any, Callable, Sequence, TypeVar
+from typing import Any, Callable, Iterator, Sequence, TypeVar
 
 logger = logging.getLogger(__name__.split(".")[0])
 
@@ -87,6 +88,19 @@ def command(main: Callable[..., T]) -> Callable[..., T]:
     return run
 
 
+@contextlib.contextmanager
+def about(flag: str | None) -> Iterator[None]:
+    """Name `flag` (the input they are about) in the user errors raised inside, as
+    `flag: message`, unless they do already or `flag` is None."""
+    try:
+        yield
+    except UserError as err:
+        text = message(err)
+        if flag is None or flag in text:
+            raise
+        raise type(err)(f"{flag}: {text}") from err
+
+
 def positive(flag: str, value: float | int | None, zero: bool = False) -> None:
     """Refuse a count or size that is not > 0 (>= 0 with `zero`); None passes (not given)."""
     if value is None:
@@ -95,26 +109,25 @@ def positive(flag: str, value: float | int | None, zero: bool = False) -> None:
         raise UserError(f"{flag} must be {'>= 0' if zero else '> 0'}, not {value}.")
 
 
-def existing_file(flag: str, path: Path | str | None) -> None:
+def existing_file(flag: str | None, path: Path | str | None) -> None:
     """Refuse an input path that is missing or not a file; None passes (not given)."""
-    if path is None:
-        return
-    path = Path(path)
-    if not path.exists():
-        raise MissingInputError(f"{flag}: {path} does not exist.")
-    if not path.is_file():
-        raise UserError(f"{flag}: {path} is not a file.")
+    _existing(flag, path, Path.is_file, "a file")
 
 
-def existing_dir(flag: str, path: Path | str | None) -> None:
+def existing_dir(flag: str | None, path: Path | str | None) -> None:
     """Refuse an input folder that is missing or not a folder; None passes (not given)."""
+    _existing(flag, path, Path.is_dir, "a folder")
+
+
+def _existing(flag: str | None, path: Path | str | None, is_kind: Callable[[Path], bool],
+              kind: str) -> None:
     if path is None:
         return
-    path = Path(path)
+    path, prefix = Path(path), f"{flag}: " if flag else ""
     if not path.exists():
-        raise MissingInputError(f"{flag}: {path} does not exist.")
-    if not path.is_dir():
-        raise UserError(f"{flag}: {path} is not a folder.")
+        raise MissingInputError(f"{prefix}{path} does not exist.")
+    if not is_kind(path):
+        raise UserError(f"{prefix}{path} is not {kind}.")
 
 
 def output_file(flag: str, path: Path | str | None, inputs: Sequence[Path | str | None] = ()

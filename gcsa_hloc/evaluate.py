@@ -9,7 +9,12 @@ LaMAR: rotation angle of T_est^-1 T_gt and camera-centre distance, recall at (1 
 `python -m gcsa_hloc.evaluate` runs every re-ranker on a labelled split (ground-truth .npz of
 `gcsa_hloc.ground_truth`, global descriptors, optional side information and checkpoints), prints
 the paper-style table and writes it as JSON and as a PNG bar chart. Metrics are fractions in
-[0, 1]; the table and the chart show percentages.
+[0, 1]; the table and the chart show percentages. With `--results RESULTS --poses_gt GT` it
+evaluates poses instead: an hloc results file against ground truth in the same format (e.g.
+`queries/queries_gt.txt` of `gcsa_hloc.hloc_export`). A results file without any pose is
+refused there (an empty file is what a hand-emptied or truncated file looks like; were it a
+run that localized nothing, every recall would be 0), and so is one that names none of the
+ground-truth images.
 """
 from __future__ import annotations
 
@@ -26,8 +31,10 @@ import torch
 from tqdm import tqdm
 
 from . import logger
+from .errors import (MissingInputError, UnknownNameError, UserError, command, existing_file,
+                     output_file, positive)
 from .geometry import rotation_error_deg
-from .io import FormatError, atomic_path, list_h5_names, read_global_descriptors
+from .io import FormatError, atomic_path, list_h5_names, read_global_descriptors, read_npz
 
 MAP_KS = (1, 5, 10, 20)
 RECALL_KS = (5, 10, 20)
@@ -127,17 +134,18 @@ def ranked_relevance(retrieval: Mapping[str, Sequence[str]], labels: Mapping[str
 
 
 def load_labels(path: Path | str) -> dict[str, np.ndarray]:
-    """Read and check a ground-truth .npz (topk, labels, num_pos, query_names, db_names)."""
+    """Read and check a ground-truth .npz (topk, labels, num_pos, query_names, db_names);
+    user errors naming the file."""
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"Ground-truth file {path} does not exist.")
-    with np.load(path, allow_pickle=False) as data:
-        missing = [k for k in LABEL_KEYS if k not in data]
-        if missing:
-            raise FormatError(f"Ground-truth file {path} lacks the arrays {missing}.")
-        out = {k: data[k] for k in data.files}
+    out = read_npz(path, "ground-truth file")
+    missing = [k for k in LABEL_KEYS if k not in out]
+    if missing:
+        raise FormatError(f"Ground-truth file {path} lacks the arrays {missing}.")
     topk, labels = out["topk"], out["labels"]
     q, m = len(out["query_names"]), len(out["db_names"])
+    if topk.dtype.kind not in "iu" or labels.dtype.kind not in "biu":
+        raise FormatError(f"{path}: topk ({topk.dtype}) and labels ({labels.dtype}) must be "
+                          "integer / boolean arrays.")
     if topk.ndim != 2 or labels.shape != topk.shape or len(topk) != q:
         raise FormatError(
             f"{path}: topk {topk.shape} and labels {labels.shape} must both be (Q, N) with "
@@ -205,8 +213,8 @@ def load_table(
 ) -> tuple[Table, list[Split]]:
     """Load labelled splits with the descriptors (and side info) of all their images.
 
-    Raises a ValueError naming the ground-truth file if it names images that the descriptor
-    files lack.
+    Raises an UnknownNameError (a ValueError) naming the ground-truth file if it names images
+    that the descriptor files lack.
     """
     gts = [load_labels(p) for p in gt_paths]
     if isinstance(global_descriptors, (str, Path)):
@@ -214,13 +222,13 @@ def load_table(
     available = set()
     for p in global_descriptors:
         if not Path(p).exists():
-            raise FileNotFoundError(f"Global descriptor file {p} does not exist.")
+            raise MissingInputError(f"Global descriptor file {p} does not exist.")
         available.update(list_h5_names(p))
     for path, gt in zip(gt_paths, gts):
         used = np.union1d(gt["query_names"], gt["db_names"])
         missing = used[~np.isin(used, list(available))]
         if len(missing):
-            raise ValueError(
+            raise UnknownNameError(
                 f"The labels {path} name {len(missing)} image(s) missing from the global "
                 f"descriptors {[str(p) for p in global_descriptors]}, e.g. {missing[:3].tolist()}:"
                 " labels and descriptors come from different image lists."
@@ -344,9 +352,9 @@ def main(
             names = [n for n in names if n not in skipped]
     else:
         names = list(rerankers)
-    unknown = [n for n in names if n not in RERANKERS]
+    unknown = [n for n in [*names, *(confs or {})] if n not in RERANKERS]
     if unknown:
-        raise ValueError(f"Unknown re-rankers {unknown}; registered: {sorted(RERANKERS)}.")
+        raise UnknownNameError(f"Unknown re-rankers {unknown}; registered: {sorted(RERANKERS)}.")
     table, splits = load_table(gt, global_descriptors, side_info, device)
     split = Split.concat(splits)
     models = {n: get_reranker(n, (confs or {}).get(n)) for n in names}
@@ -368,6 +376,35 @@ def main(
     return report
 
 
+def evaluate_poses(results: Path, poses_gt: Path, output: Path | None = None) -> dict:
+    """Pose recall (`POSE_THRESHOLDS`) of an hloc results file against ground truth in the same
+    format; prints it and writes it as JSON to `output` if given. A results file without any
+    pose, or naming none of the ground-truth images, is refused (module docstring)."""
+    from .localize import read_results
+
+    gt = read_results(poses_gt)
+    if not gt:
+        raise UserError(f"The ground truth {poses_gt} holds no pose: nothing to evaluate on.")
+    est = read_results(results)
+    if not est:
+        raise UserError(f"The results file {results} holds no pose at all (an empty file): "
+                        "nothing to evaluate (had no query been localized, every recall would "
+                        "be 0).")
+    known = [n for n in est if n in gt]
+    if not known:
+        raise UnknownNameError(f"The results file {results} names none of the {len(gt)} "
+                               f"images of the ground truth {poses_gt}, e.g. {list(est)[:3]}")
+    recall = pose_recall(*pose_errors(est, gt))
+    report = {"results": str(results), "ground_truth": str(poses_gt), "num_queries": len(gt),
+              "num_estimated": len(known), "recall": recall}
+    print(f"{len(known)} of {len(gt)} queries estimated; recall "
+          + ", ".join(f"{k}: {100 * v:.1f}%" for k, v in recall.items()))
+    if output is not None:
+        with atomic_path(output) as tmp:
+            tmp.write_text(json.dumps(report, indent=2))
+    return report
+
+
 def _key_value(text: str) -> tuple[str, str]:
     key, sep, value = text.partition("=")
     if not sep or not key:
@@ -375,13 +412,36 @@ def _key_value(text: str) -> tuple[str, str]:
     return key, value
 
 
-if __name__ == "__main__":
+def _device(name: str | None) -> str | None:
+    """`name` if torch knows the device and it is available here; UserError naming --device."""
+    if name is None:
+        return None
+    try:
+        device = torch.device(name)
+    except RuntimeError:
+        raise UserError(f"--device: unknown torch device {name!r} (e.g. cpu, cuda, cuda:0).") \
+            from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise UserError(f"--device: {name} asked for, but CUDA is not available here.")
+    return name
+
+
+@command
+def cli(argv: Sequence[str] | None = None) -> dict:
+    """Entry point of `python -m gcsa_hloc.evaluate`; bad input exits with one error line.
+    Flags, paths, names and confs are checked before anything is loaded."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--gt", type=Path, nargs="+", required=True,
+    parser.add_argument("--gt", type=Path, nargs="+",
                         help="ground-truth .npz of the split (several are concatenated)")
-    parser.add_argument("--global_descriptors", type=Path, nargs="+", required=True)
+    parser.add_argument("--global_descriptors", type=Path, nargs="+")
     parser.add_argument("--side_info", type=Path)
-    parser.add_argument("--output", type=Path, required=True, help="JSON path (PNG beside it)")
+    parser.add_argument("--output", type=Path,
+                        help="JSON path (PNG beside it); optional with --results")
+    parser.add_argument("--results", type=Path,
+                        help="pose mode: hloc results file (name qw qx qy qz tx ty tz)")
+    parser.add_argument("--poses_gt", type=Path,
+                        help="pose mode: ground truth in the same format (hloc_export's "
+                             "queries/queries_gt.txt)")
     parser.add_argument("--rerankers", nargs="*", default=None,
                         help="training-free re-rankers (default: all registered)")
     parser.add_argument("--checkpoints", type=_key_value, nargs="*", default=[],
@@ -390,7 +450,51 @@ if __name__ == "__main__":
                         help="conf overrides of a registered re-ranker")
     parser.add_argument("--device", default=None)
     parser.add_argument("--batch_size", type=int, default=64)
-    args = parser.parse_args()
-    main(args.gt, args.global_descriptors, args.output, args.side_info, args.rerankers,
-         {k: Path(v) for k, v in args.checkpoints}, {k: json.loads(v) for k, v in args.conf},
-         args.device, args.batch_size)
+    args = parser.parse_args(argv)
+    if args.results is not None or args.poses_gt is not None:
+        if args.results is None or args.poses_gt is None:
+            parser.error("pose mode needs both --results and --poses_gt")
+        if args.gt or args.global_descriptors:
+            parser.error("--results evaluates poses; --gt / --global_descriptors evaluate "
+                         "re-rankers: give one or the other")
+        existing_file("--results", args.results)
+        existing_file("--poses_gt", args.poses_gt)
+        output_file("--output", args.output, [args.results, args.poses_gt])
+        return evaluate_poses(args.results, args.poses_gt, args.output)
+    if not args.gt or not args.global_descriptors or args.output is None:
+        parser.error("give --gt, --global_descriptors and --output (or --results and "
+                     "--poses_gt)")
+    from .rerank import RERANKERS
+
+    positive("--batch_size", args.batch_size)
+    device = _device(args.device)
+    for flag, paths in (("--gt", args.gt), ("--global_descriptors", args.global_descriptors),
+                        ("--side_info", [args.side_info]),
+                        ("--checkpoints", [Path(v) for _, v in args.checkpoints])):
+        for path in paths:
+            existing_file(flag, path)
+    inputs = [*args.gt, *args.global_descriptors, args.side_info,
+              *(Path(v) for _, v in args.checkpoints)]
+    output_file("--output", args.output, inputs)
+    output_file("--output", args.output.with_suffix(".png"), inputs)
+    unknown = [n for n in (args.rerankers or []) if n not in RERANKERS]
+    if unknown:
+        raise UnknownNameError(f"--rerankers: unknown {unknown}; registered: "
+                               f"{sorted(RERANKERS)}.")
+    confs = {}
+    for name, text in args.conf:
+        if name not in RERANKERS:
+            raise UnknownNameError(f"--conf: unknown re-ranker {name!r}; registered: "
+                                   f"{sorted(RERANKERS)}.")
+        try:
+            confs[name] = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise UserError(f"--conf {name}: not JSON ({err}): {text!r}") from None
+        if not isinstance(confs[name], dict):
+            raise UserError(f"--conf {name}: expected a JSON object, got {text!r}")
+    return main(args.gt, args.global_descriptors, args.output, args.side_info, args.rerankers,
+                {k: Path(v) for k, v in args.checkpoints}, confs, device, args.batch_size)
+
+
+if __name__ == "__main__":
+    cli()

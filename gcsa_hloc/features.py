@@ -17,7 +17,7 @@ import argparse
 import importlib
 import types
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Callable, Iterable, Mapping, Sequence
 
 import cv2
 import h5py
@@ -26,7 +26,10 @@ import torch
 from tqdm import tqdm
 
 from . import logger
-from .io import FormatError, H5Appender, opened_h5, output_path, read_image_list
+from .errors import (MissingInputError, UnknownNameError, UserError, command, existing_dir,
+                     existing_file, output_dir, positive)
+from .io import (FormatError, H5Appender, check_h5_output, image_group, opened_h5, output_path,
+                 read_image_list)
 
 confs = {
     "aliked-n16": {
@@ -62,7 +65,7 @@ REQUIRED = ("keypoints", "descriptors", "image_size")  # datasets of a complete 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".JPG", ".JPEG", ".PNG")
 
 
-class ImageDecodeError(OSError):
+class ImageDecodeError(FormatError):
     """An image file exists but cannot be decoded; the message names the image."""
 
 
@@ -87,6 +90,35 @@ def hloc_module(name: str) -> types.ModuleType | None:
         return None
 
 
+def check_known_conf(conf: str | dict, ours: Mapping[str, dict], hloc_name: str, what: str,
+                     flag: str | None = None, is_ours: Callable[[dict], bool] = lambda c: True
+                     ) -> None:
+    """UnknownNameError, naming `flag` and the known confs, unless `conf` is a name of `ours`,
+    a conf dict that `is_ours`, or (where hloc is importable) a conf of `hloc.<hloc_name>`.
+    Cheap: no model is built."""
+    if (conf in ours) if isinstance(conf, str) else is_ours(conf):
+        return
+    hloc = hloc_module(hloc_name)
+    if hloc is not None and (not isinstance(conf, str) or conf in hloc.confs):
+        return
+    label = conf if isinstance(conf, str) else conf.get("model", {}).get("name", conf)
+    theirs = (f"; hloc's: {sorted(hloc.confs)}" if hloc is not None
+              else " (hloc's confs need hloc, which is not importable)")
+    raise UnknownNameError(f"{flag + ': ' if flag else ''}unknown {what} conf {label!r}; "
+                           f"known: {sorted(ours)}{theirs}.")
+
+
+def is_ours(conf: dict) -> bool:
+    """Whether a local feature conf dict is run here (not by hloc)."""
+    return conf.get("model", {}).get("name") in DETECTION_NOISE
+
+
+def check_conf(conf: str | dict, flag: str | None = None) -> None:
+    """Refuse a local feature conf that is neither ours nor hloc's (where hloc is importable);
+    the UnknownNameError names `flag` (if given) and the known confs. Builds no model."""
+    check_known_conf(conf, confs, "extract_features", "local feature", flag, is_ours)
+
+
 def device() -> str:
     """The torch device used for inference."""
     return "cuda" if torch.cuda.is_available() else "cpu"
@@ -98,7 +130,7 @@ def build_extractor(model_conf: dict) -> torch.nn.Module:
     classes = {"aliked": lg.ALIKED, "disk": lg.DISK}
     name = model_conf["name"]
     if name not in classes:
-        raise ValueError(
+        raise UnknownNameError(
             f"Unknown local feature model {name!r}; expected one of {sorted(classes)}."
         )
     kwargs = {k: v for k, v in model_conf.items() if k != "name"}
@@ -106,10 +138,10 @@ def build_extractor(model_conf: dict) -> torch.nn.Module:
 
 
 def read_image(path: Path, name: str | None = None) -> np.ndarray:
-    """An RGB uint8 (H, W, 3) image; FileNotFoundError / ImageDecodeError naming the image."""
+    """An RGB uint8 (H, W, 3) image; MissingInputError / ImageDecodeError naming the image."""
     label = name or str(path)
     if not Path(path).is_file():
-        raise FileNotFoundError(f"Image {label} does not exist at {path}.")
+        raise MissingInputError(f"Image {label} does not exist at {path}.")
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None or image.size == 0:
         raise ImageDecodeError(f"Image {label} at {path} could not be decoded.")
@@ -158,11 +190,28 @@ def list_images(image_dir: Path, image_list: Path | Iterable[str] | None) -> lis
             if p.suffix in IMAGE_EXTENSIONS and p.is_file()
         )
         if not names:
-            raise FileNotFoundError(f"No images found in {image_dir}.")
+            raise MissingInputError(f"No images ({', '.join(IMAGE_EXTENSIONS[:3])}) found in "
+                                    f"{image_dir}.")
         return names
     if isinstance(image_list, (str, Path)):
         return read_image_list(image_list)
     return list(image_list)
+
+
+def check_images(image_dir: Path, names: Sequence[str]) -> None:
+    """Before any extraction: MissingInputError naming an image of `names` that is not a file
+    in `image_dir`, ImageDecodeError naming one that no image reader recognises (its header is
+    read, not the whole image)."""
+    missing = [n for n in names if not (image_dir / n).is_file()]
+    if missing:
+        raise MissingInputError(
+            f"{len(missing)} image(s) of the list are not in the image folder {image_dir}, "
+            f"e.g. {missing[:3]}"
+        )
+    for n in names:
+        if not cv2.haveImageReader(str(image_dir / n)):
+            raise ImageDecodeError(f"Image {n} at {image_dir / n} is not an image file that "
+                                   "can be decoded.")
 
 
 def check_keypoints(path: Path, name: str, kp: np.ndarray, size: np.ndarray) -> None:
@@ -207,11 +256,10 @@ def read_keypoints(path: Path, names: Iterable[str]) -> dict[str, tuple[np.ndarr
     out = {}
     with opened_h5(path) as fd:
         for name in names:
-            if name not in fd or "keypoints" not in fd[name] or "image_size" not in fd[name]:
-                raise KeyError(f"Image {name} has no keypoints/image_size in {path}.")
-            dset = fd[name]["keypoints"]
+            group = image_group(fd, name, ("keypoints", "image_size"))
+            dset = group["keypoints"]
             kp = dset[()]
-            check_keypoints(path, name, kp, fd[name]["image_size"][()])
+            check_keypoints(path, name, kp, group["image_size"][()])
             out[name] = (kp.astype(np.float64), float(dset.attrs.get("uncertainty", 1.0)))
     return out
 
@@ -219,26 +267,18 @@ def read_keypoints(path: Path, names: Iterable[str]) -> dict[str, tuple[np.ndarr
 def read_features(path: Path, name: str, hfile: h5py.File | None = None) -> dict[str, np.ndarray]:
     """All datasets of image `name` (descriptors (D, N)), checked with `check_features`."""
     with opened_h5(path if hfile is None else hfile) as fd:
-        if name not in fd:
-            raise KeyError(f"Image {name} is not in the features file {path}.")
-        feats = {k: v[()] for k, v in fd[name].items() if isinstance(v, h5py.Dataset)}
+        feats = {k: v[()] for k, v in image_group(fd, name, ()).items()
+                 if isinstance(v, h5py.Dataset)}
     check_features(path, name, feats)
     return feats
 
 
 def _run_hloc(conf: str | dict, image_dir, export_dir, as_half, image_list, feature_path,
               overwrite) -> Path:
-    """Delegate a conf we do not implement to hloc.extract_features."""
+    """Delegate a conf we do not implement (checked by `check_conf`) to hloc.extract_features."""
     hloc = hloc_module("extract_features")
     label = conf if isinstance(conf, str) else conf.get("model", {}).get("name")
-    if hloc is None:
-        raise ValueError(
-            f"Local feature conf {label!r} is not implemented here (ours: {sorted(confs)}) and "
-            "hloc is not importable to run it."
-        )
     if isinstance(conf, str):
-        if conf not in hloc.confs:
-            raise ValueError(f"Unknown conf {conf!r}: neither ours {sorted(confs)} nor hloc's.")
         conf = hloc.confs[conf]
     logger.info("Running hloc.extract_features for conf %s.", label)
     return Path(hloc.main(conf, Path(image_dir), export_dir, as_half=as_half,
@@ -259,25 +299,29 @@ def main(
     Same signature and semantics as hloc's extract_features.main: appends to an existing file,
     skips images already in it unless `overwrite`. `as_half` stores descriptors and scores in
     float16; keypoints always stay float32 (float16 would quantise them to 0.25 px at 320 px).
+    Conf, paths and images are checked before the model is built (`check_conf`,
+    `check_images`).
     """
+    check_conf(conf)
     if isinstance(conf, str) and conf in confs:
         conf = confs[conf]
-    if isinstance(conf, str) or conf.get("model", {}).get("name") not in DETECTION_NOISE:
+    if not is_ours(conf):
         return _run_hloc(conf, image_dir, export_dir, as_half, image_list, feature_path, overwrite)
     image_dir = Path(image_dir)
+    existing_dir("image_dir", image_dir)
     feature_path = output_path(feature_path, export_dir, conf, "feature_path")
+    check_h5_output("feature_path", feature_path,
+                    [image_list] if isinstance(image_list, (str, Path)) else [])
     names = list_images(image_dir, image_list)
-    missing = [n for n in names if not (image_dir / n).is_file()]
-    if missing:
-        raise FileNotFoundError(
-            f"{len(missing)} image(s) of the list do not exist in {image_dir}, e.g. {missing[:3]}"
-        )
+    if not names:
+        raise UserError(f"The image list {image_list} names no image.")
     half = np.float16 if as_half else np.float32
     with H5Appender(feature_path, REQUIRED, batch_size=64, overwrite=overwrite) as output:
         todo = [n for n in names if n not in output.done]
         if not todo:
             logger.info("All %d images already in %s.", len(names), feature_path)
             return feature_path
+        check_images(image_dir, todo)
         logger.info("Extracting %s features of %d images into %s.", conf["model"]["name"],
                     len(todo), feature_path)
         model = build_extractor(conf["model"])
@@ -293,7 +337,9 @@ def main(
     return feature_path
 
 
-if __name__ == "__main__":
+@command
+def cli(argv: Sequence[str] | None = None) -> Path:
+    """Entry point of `python -m gcsa_hloc.features`; bad input exits with one error line."""
     parser = argparse.ArgumentParser(description="Extract local features into an hloc h5 file.")
     parser.add_argument("--image_dir", type=Path, required=True)
     parser.add_argument("--export_dir", type=Path)
@@ -305,9 +351,16 @@ if __name__ == "__main__":
     parser.add_argument("--max_keypoints", type=int, help="override the conf's max keypoints")
     parser.add_argument("--resize_max", type=int, help="shrink longer image side to this")
     parser.add_argument("--overwrite", action="store_true")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.export_dir is None and args.feature_path is None:
         parser.error("give --export_dir or --feature_path")
+    check_conf(args.conf, "--conf")
+    positive("--max_keypoints", args.max_keypoints)
+    positive("--resize_max", args.resize_max)
+    existing_dir("--image_dir", args.image_dir)
+    existing_file("--image_list", args.image_list)
+    output_dir("--export_dir", args.export_dir)
+    check_h5_output("--feature_path", args.feature_path, [args.image_list])
     conf = args.conf
     if conf in confs:
         conf = {**confs[conf], "model": dict(confs[conf]["model"]),
@@ -318,5 +371,9 @@ if __name__ == "__main__":
             conf["preprocessing"]["resize_max"] = args.resize_max
     elif args.max_keypoints is not None or args.resize_max is not None:
         parser.error("--max_keypoints / --resize_max only apply to our own confs")
-    main(conf, args.image_dir, args.export_dir, args.as_half, args.image_list, args.feature_path,
-         args.overwrite)
+    return main(conf, args.image_dir, args.export_dir, args.as_half, args.image_list,
+                args.feature_path, args.overwrite)
+
+
+if __name__ == "__main__":
+    cli()

@@ -24,8 +24,11 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from . import logger
-from .features import hloc_module, read_features
-from .io import FormatError, H5Appender, atomic_path, list_h5_names, opened_h5, output_path
+from .errors import (MissingInputError, UnknownNameError, UserError, command, existing_dir,
+                     existing_file, output_dir, output_file, positive)
+from .features import check_known_conf, hloc_module, read_features
+from .io import (FormatError, H5Appender, atomic_path, check_h5_output, list_h5_names, opened_h5,
+                 output_path, read_npz)
 from .retrieval import parse_names
 
 confs = {
@@ -43,6 +46,13 @@ DEFAULT_CONF = "vlad"
 DEFAULT_FIT_PREFIX = "map/"  # LaMAR map session
 
 
+def check_conf(conf: str | dict, flag: str | None = None) -> None:
+    """Refuse a global descriptor conf that is neither ours nor hloc's (where hloc is
+    importable); the UnknownNameError names `flag` (if given) and the known confs."""
+    check_known_conf(conf, confs, "extract_features", "global descriptor", flag,
+                     lambda c: "num_clusters" in c)
+
+
 def vocabulary_path(global_path: Path) -> Path:
     """Where the vocabulary of a global-feats file is kept."""
     global_path = Path(global_path)
@@ -55,7 +65,8 @@ def kmeans(x: torch.Tensor, k: int, iterations: int, seed: int) -> torch.Tensor:
     An empty cluster is re-seeded with the point farthest from its centre.
     """
     if len(x) < k:
-        raise ValueError(f"k-means needs at least {k} descriptors, got {len(x)}.")
+        raise UserError(f"k-means needs at least {k} descriptors, got {len(x)}: fit on more "
+                        "images or use fewer clusters (num_clusters).")
     gen = torch.Generator().manual_seed(seed)
     centres = x.new_empty((k, x.shape[1]))
     centres[0] = x[torch.randint(len(x), (1,), generator=gen)]
@@ -131,16 +142,23 @@ def fit_vocabulary(features: Path, names: Sequence[str], conf: dict) -> np.ndarr
     return kmeans(x, conf["num_clusters"], conf["iterations"], conf["seed"]).numpy()
 
 
+def read_vocabulary(path: Path) -> np.ndarray:
+    """The centres (K, D) of a saved vocabulary; FormatError naming the file if it is not one."""
+    centres = read_npz(path, "vocabulary").get("centres")
+    if centres is None or centres.ndim != 2 or not len(centres):
+        raise FormatError(f"The vocabulary {path} has no 'centres' array of shape (K, D).")
+    return centres
+
+
 def load_or_fit_vocabulary(path: Path, features: Path, fit_names: Sequence[str], conf: dict
                            ) -> np.ndarray:
     """The vocabulary saved at `path`, fitting and saving it first if it does not exist."""
     if path.exists():
-        with np.load(path) as data:
-            centres = data["centres"]
+        centres = read_vocabulary(path)
         logger.info("Reusing the vocabulary %s (%d words).", path, len(centres))
         return centres
     if not fit_names:
-        raise ValueError(
+        raise UserError(
             f"No images to fit the VLAD vocabulary on (and no vocabulary at {path}); give "
             "fit_list or a fit_prefix matching the map images."
         )
@@ -171,44 +189,43 @@ def main(
     (default: names starting with `map/`) if `vocabulary` (default `<global stem>-vocab.npz`)
     does not exist yet. Images already in
     the output are skipped unless `overwrite`. An hloc conf name (e.g. `netvlad`) runs hloc's
-    extractor on `image_dir` instead.
+    extractor on `image_dir` instead. Conf, paths and image names are checked before any
+    descriptor is computed.
     """
+    check_conf(conf)
     if isinstance(conf, str) and conf in confs:
         conf = confs[conf]
     if isinstance(conf, str) or "num_clusters" not in conf:
         hloc = hloc_module("extract_features")
-        if hloc is None:
-            raise ValueError(
-                f"Global descriptor conf {conf!r} is not implemented here (ours: {sorted(confs)})"
-                " and hloc is not importable to run it."
-            )
         if image_dir is None:
-            raise ValueError("hloc's global extractors need image_dir.")
+            raise UserError("hloc's global extractors need image_dir.")
         hconf = hloc.confs[conf] if isinstance(conf, str) else conf
         return Path(hloc.main(hconf, Path(image_dir), export_dir, as_half=as_half,
                               image_list=image_list, feature_path=global_path,
                               overwrite=overwrite))
     if features is None or not Path(features).exists():
-        raise FileNotFoundError(f"Local features file {features} does not exist.")
+        raise MissingInputError(f"Local features file {features} does not exist.")
     features = Path(features)
     global_path = output_path(global_path, export_dir, conf, "global_path")
+    vocab_file = Path(vocabulary) if vocabulary is not None else vocabulary_path(global_path)
+    check_h5_output("global_path", global_path, [features, vocabulary, *(
+        p for p in (image_list, fit_list) if isinstance(p, (str, Path)))])
     all_names = list_h5_names(features)
-    names = parse_names(None, image_list, all_names)
+    names = parse_names(None, image_list, all_names, "image")
     absent = sorted(set(names) - set(all_names))
     if absent:
-        raise KeyError(f"{len(absent)} image(s) are not in {features}, e.g. {absent[:3]}")
+        raise UnknownNameError(
+            f"{len(absent)} image(s) are not in the features file {features}, e.g. {absent[:3]}")
     if fit_prefix is None and fit_list is None:
         fit_prefix = DEFAULT_FIT_PREFIX
     try:
-        fit_names = parse_names(fit_prefix, fit_list, all_names)
-    except ValueError:
-        fit_names = []  # an existing vocabulary needs none
+        fit_names = parse_names(fit_prefix, fit_list, all_names, "fit")
+    except UnknownNameError:
+        fit_names = []  # no image with the prefix: an existing vocabulary needs none
     absent = sorted(set(fit_names) - set(all_names))
     if absent:
-        raise KeyError(
-            f"{len(absent)} vocabulary image(s) are not in {features}, e.g. {absent[:3]}"
-        )
-    vocab_file = Path(vocabulary) if vocabulary is not None else vocabulary_path(global_path)
+        raise UnknownNameError(f"{len(absent)} vocabulary image(s) are not in the features "
+                               f"file {features}, e.g. {absent[:3]}")
     dtype = np.float16 if as_half else np.float32
     with H5Appender(global_path, ("global_descriptor",), overwrite=overwrite) as output:
         todo = [n for n in names if n not in output.done]
@@ -234,25 +251,54 @@ def main(
     return global_path
 
 
-if __name__ == "__main__":
+@command
+def cli(argv: Sequence[str] | None = None) -> Path:
+    """Entry point of `python -m gcsa_hloc.global_features`; bad input exits with one line."""
     parser = argparse.ArgumentParser(description="VLAD global descriptors into an hloc h5 file.")
     parser.add_argument("--features", type=Path, help="local features h5 (our VLAD conf)")
     parser.add_argument("--export_dir", type=Path)
     parser.add_argument("--global_path", type=Path)
-    parser.add_argument("--conf", default=DEFAULT_CONF)
+    parser.add_argument("--conf", default=DEFAULT_CONF,
+                        help=f"one of {sorted(confs)} (or an hloc conf name if hloc is installed)")
     parser.add_argument("--image_list", type=Path)
     parser.add_argument("--fit_list", type=Path)
     parser.add_argument("--fit_prefix", nargs="+", help=f"default: {DEFAULT_FIT_PREFIX}")
-    parser.add_argument("--vocabulary", type=Path)
+    parser.add_argument("--vocabulary", type=Path,
+                        help="vocabulary .npz: read if it exists, else fitted and written there")
     parser.add_argument("--num_clusters", type=int)
     parser.add_argument("--image_dir", type=Path, help="images, for hloc's global confs")
     parser.add_argument("--as_half", action="store_true")
     parser.add_argument("--overwrite", action="store_true")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.export_dir is None and args.global_path is None:
         parser.error("give --export_dir or --global_path")
+    check_conf(args.conf, "--conf")
+    ours = args.conf in confs
+    if ours and args.features is None:
+        parser.error(f"--conf {args.conf} needs --features")
+    if not ours and args.image_dir is None:
+        parser.error(f"--conf {args.conf} (hloc's) needs --image_dir")
+    positive("--num_clusters", args.num_clusters)
+    existing_file("--features", args.features)
+    existing_dir("--image_dir", args.image_dir)
+    existing_file("--image_list", args.image_list)
+    existing_file("--fit_list", args.fit_list)
+    output_dir("--export_dir", args.export_dir)
+    inputs = [args.features, args.image_list, args.fit_list, args.vocabulary]
+    check_h5_output("--global_path", args.global_path, inputs)
+    if args.vocabulary is not None:
+        if args.vocabulary.exists():
+            existing_file("--vocabulary", args.vocabulary)
+            read_vocabulary(args.vocabulary)
+        else:
+            output_file("--vocabulary", args.vocabulary)
     conf = args.conf
-    if conf in confs and args.num_clusters is not None:
+    if ours and args.num_clusters is not None:
         conf = {**confs[conf], "num_clusters": args.num_clusters}
-    main(conf, args.features, args.export_dir, args.image_list, args.global_path, args.fit_list,
-         args.fit_prefix, args.vocabulary, args.overwrite, args.as_half, args.image_dir)
+    return main(conf, args.features, args.export_dir, args.image_list, args.global_path,
+                args.fit_list, args.fit_prefix, args.vocabulary, args.overwrite, args.as_half,
+                args.image_dir)
+
+
+if __name__ == "__main__":
+    cli()

@@ -37,9 +37,13 @@ import torch
 
 from . import logger
 from .capture import Capture, ImageRecord
+from .errors import (UnknownNameError, UserError, command, existing_dir, existing_file,
+                     output_file, positive)
 from .features import read_keypoints
 from .geometry import fov_overlap, fundamental_matrix, invert_pose, sampson_error_sq
-from .io import FormatError, atomic_path, read_global_descriptors, write_pairs
+from .io import (FormatError, atomic_path, atomic_paths, check_h5_output, list_h5_names,
+                 read_global_descriptors, read_model, write_pairs)
+from .matching import check_conf as check_matcher
 from .matching import confs as matcher_confs
 from .matching import main as match
 from .matching import read_matches_flat
@@ -141,29 +145,51 @@ def score_pairs(
     names = sorted({n for p in pairs for n in p})
     missing = [n for n in names if n not in cameras or cam_to_world.get(n) is None]
     if missing:
-        raise KeyError(f"{len(missing)} image(s) have no camera or pose, e.g. {missing[:3]}")
+        raise UnknownNameError(
+            f"{len(missing)} image(s) have no camera or pose, e.g. {missing[:3]}")
     keypoints = read_keypoints(features, names)
     owner, _, _, eps2 = match_sampson_errors(pairs, matches, keypoints, cameras, cam_to_world)
     return (sampson_score(eps2, owner, len(pairs), tau2),
             np.bincount(owner, minlength=len(pairs)))
 
 
+def check_sessions(capture: Capture, session_ids: Sequence[str], flag: str) -> None:
+    """UnknownNameError naming `flag`, the scene and its sessions if one of `session_ids` is
+    not a session of `capture`."""
+    unknown = [s for s in session_ids if s not in capture.session_ids]
+    if unknown:
+        raise UnknownNameError(f"{flag}: the scene {capture.root} has no session(s) {unknown}; "
+                               f"its sessions: {capture.session_ids}.")
+
+
 def select_queries(
     capture: Capture, mode: str, map_session: str = "map",
     query_sessions: Sequence[str] = VAL_SESSIONS,
 ) -> tuple[list[ImageRecord], list[ImageRecord]]:
-    """(queries, database) image records with known poses for `train` or `val` labels."""
+    """(queries, database) image records with known poses for `train` or `val` labels; a
+    session that is unknown, has no ground truth or no posed image is refused."""
+    if mode not in ("train", "val"):
+        raise UserError(f"mode must be 'train' or 'val', got {mode!r}")
+    check_sessions(capture, [map_session], "map_session")
+    if mode == "val":
+        check_sessions(capture, query_sessions, "query_sessions")
     db = [r for r in capture.session(map_session).images() if r.cam_to_world is not None]
+    if not db:
+        raise UserError(f"The map session {map_session} of {capture.root} has no image with a "
+                        "known pose.")
     if mode == "train":
         return db, db
-    if mode != "val":
-        raise ValueError(f"mode must be 'train' or 'val', got {mode!r}")
     queries = []
     for sid in query_sessions:
         session = capture.session(sid)
         if not session.ground_truth_available():
-            raise ValueError(f"Session {sid} has no ground truth to label validation queries.")
-        queries += [r for r in session.query_images() if r.cam_to_world is not None]
+            raise UserError(f"Session {sid} of {capture.root} has no ground truth to label "
+                            "validation queries.")
+        posed = [r for r in session.query_images() if r.cam_to_world is not None]
+        if not posed:
+            raise UserError(f"Session {sid} of {capture.root} has no query image with a "
+                            "known pose.")
+        queries += posed
     return queries, db
 
 
@@ -200,7 +226,8 @@ def candidates_by_name(
                             min_score=None)
     k = int((idx >= 0).sum(1).min()) if len(idx) else 0
     if k < 1:
-        raise ValueError("Some query has no valid database candidate.")
+        raise UserError("Some query has no valid database candidate (every database image is "
+                        "the query itself or excluded).")
     if k < num_candidates:
         logger.warning("Only %d candidates per query are valid (asked for %d).", k,
                        num_candidates)
@@ -214,33 +241,76 @@ def label_pairs(
     matcher: str | dict, matches: Path | None, tau2: float = TAU2, min_score: float = MIN_SCORE,
 ) -> Path:
     """Match and Sampson-score the candidates `topk` (Q, N) of the queries; writes the `.npz`
-    (layout in the module docstring) and its `-pairs.txt` / `-scores.txt` companions."""
+    (layout in the module docstring) and its `-pairs.txt` / `-scores.txt` companions, all
+    three or none (the matches file is appended to in place, item by item)."""
     output = Path(output)
     pairs = [(q, db_names[j]) for q, row in zip(query_names, topk) for j in row]
     stem = output.with_suffix("")
-    pairs_path = Path(f"{stem}-pairs.txt")
-    write_pairs(pairs_path, pairs)
-    if matches is None:
-        conf = matcher_confs[matcher] if isinstance(matcher, str) else matcher
-        matches = Path(f"{stem}-{conf['output']}.h5")
-    match(matcher, pairs_path, features, matches=matches)
-    scores, num_matches = score_pairs(pairs, features, matches, cameras, cam_to_world, tau2)
-    scores = scores.reshape(topk.shape).astype(np.float32)
-    labels = scores >= min_score
-    with atomic_path(output) as tmp:
-        with open(tmp, "wb") as fd:
+    matches = default_matches(output, matcher) if matches is None else Path(matches)
+    check_outputs(output, features, matches)
+    absent = sorted({n for p in pairs for n in p} - set(list_h5_names(features)))
+    if absent:
+        raise UnknownNameError(f"{len(absent)} image(s) to label are not in the features file "
+                               f"{features}, e.g. {absent[:3]}")
+    with atomic_paths(output, f"{stem}-pairs.txt", f"{stem}-scores.txt") as (
+            npz_tmp, pairs_tmp, scores_tmp):
+        write_pairs(pairs_tmp, pairs)
+        match(matcher, pairs_tmp, features, matches=matches)
+        scores, num_matches = score_pairs(pairs, features, matches, cameras, cam_to_world, tau2)
+        scores = scores.reshape(topk.shape).astype(np.float32)
+        labels = scores >= min_score
+        with open(npz_tmp, "wb") as fd:
             np.savez(
                 fd, topk=topk, labels=labels, num_pos=labels.sum(1).astype(np.int64),
                 query_names=np.array(list(query_names)), db_names=np.array(list(db_names)),
                 scores=scores, similarity=similarity,
             )
-    with atomic_path(Path(f"{stem}-scores.txt")) as tmp:
-        tmp.write_text("".join(f"{a} {b} {s:.2f} {m}\n" for (a, b), s, m in
-                               zip(pairs, scores.ravel(), num_matches)))
+        scores_tmp.write_text("".join(f"{a} {b} {s:.2f} {m}\n" for (a, b), s, m in
+                                      zip(pairs, scores.ravel(), num_matches)))
     logger.info("%d of %d pairs relevant; %d of %d queries have a relevant candidate. -> %s",
                 int(labels.sum()), labels.size, int(labels.any(1).sum()), len(query_names),
                 output)
     return output
+
+
+def default_matches(output: Path, matcher: str | dict) -> Path:
+    """Where the matches of the labelled pairs go by default: `<stem>-<matcher output>.h5`."""
+    if isinstance(matcher, str):
+        name = matcher_confs[matcher]["output"] if matcher in matcher_confs else matcher
+    else:
+        name = matcher["output"]
+    return Path(f"{Path(output).with_suffix('')}-{name}.h5")
+
+
+def check_outputs(output: Path, features: Path, matches: Path | None,
+                  global_descriptors: Sequence[Path] = ()) -> None:
+    """Refuse output paths that are folders, lie under a file or are inputs, and a matches
+    path that exists but is not an HDF5 file."""
+    inputs = [features, matches, *global_descriptors]
+    stem = Path(output).with_suffix("")
+    for flag, path in (("output", output), ("output", f"{stem}-pairs.txt"),
+                       ("output", f"{stem}-scores.txt")):
+        output_file(flag, path, inputs)
+    check_h5_output("matches", matches, [output, features, *global_descriptors])
+
+
+def check_inputs(global_descriptors: Path | Sequence[Path], features: Path, output: Path,
+                 num_candidates: int, max_queries: int | None, matcher: str | dict,
+                 matches: Path | None) -> list[Path]:
+    """The checks of `main` and `main_from_model` before any work; returns the descriptor
+    files as a list."""
+    if isinstance(global_descriptors, (str, Path)):
+        global_descriptors = [global_descriptors]
+    global_descriptors = [Path(p) for p in global_descriptors]
+    positive("num_candidates", num_candidates)
+    positive("max_queries", max_queries)
+    check_matcher(matcher, "matcher")
+    for path in global_descriptors:
+        existing_file("global_descriptors", path)
+    existing_file("features", features)
+    check_outputs(output, features, default_matches(output, matcher) if matches is None
+                  else matches, global_descriptors)
+    return global_descriptors
 
 
 def main(
@@ -259,15 +329,18 @@ def main(
     tau2: float = TAU2,
     min_score: float = MIN_SCORE,
 ) -> Path:
-    """Label the top `num_candidates` retrieved map images of every query; writes `output`."""
+    """Label the top `num_candidates` retrieved map images of every query; writes `output`.
+    Arguments, sessions and files are checked before any matching."""
     output = Path(output)
+    global_descriptors = check_inputs(global_descriptors, features, output, num_candidates,
+                                      max_queries, matcher, matches)
     capture = Capture(scene)
     queries, db = select_queries(capture, mode, map_session, query_sessions)
     if max_queries is not None and max_queries < len(queries):
         keep = np.sort(np.random.default_rng(seed).choice(len(queries), max_queries, replace=False))
         queries = [queries[i] for i in keep]
     if not queries:
-        raise ValueError(f"No queries with known poses for mode {mode!r} in {scene}.")
+        raise UserError(f"No queries with known poses for mode {mode!r} in {scene}.")
     logger.info("Labelling %d queries x %d candidates (%s, %d database images).", len(queries),
                 num_candidates, mode, len(db))
     topk, similarity = candidates(queries, db, global_descriptors, num_candidates,
@@ -343,12 +416,10 @@ def posed_model_images(reference_sfm: Path | pycolmap.Reconstruction
     model (binary or text, as hloc writes `reference_sfm` / `sfm_*`)."""
     rec = reference_sfm
     if not isinstance(rec, pycolmap.Reconstruction):
-        if not Path(reference_sfm).is_dir():
-            raise FileNotFoundError(f"Reference model {reference_sfm} does not exist.")
-        rec = pycolmap.Reconstruction(Path(reference_sfm))
+        rec = read_model(reference_sfm)
     images = sorted((im for im in rec.images.values() if im.has_pose), key=lambda im: im.name)
     if not images:
-        raise ValueError(f"The reference model {reference_sfm} has no posed image.")
+        raise UserError(f"The reference model {reference_sfm} has no posed image.")
     cameras = {im.name: rec.cameras[im.camera_id] for im in images}
     poses = {im.name: invert_pose(np.vstack([im.cam_from_world().matrix(), [0, 0, 0, 1]]))
              for im in images}
@@ -372,6 +443,10 @@ def main_from_model(
     """Database-database labels from an hloc reference model (no Capture): every posed image
     is a training query against the model's other images, minus its neighbouring frames
     (`neighbour_mask`, `exclude_frames`); writes `output` in the layout of `main`."""
+    matcher = matcher or default_matcher()
+    global_descriptors = check_inputs(global_descriptors, features, output, num_candidates,
+                                      max_queries, matcher, matches)
+    positive("exclude_frames", exclude_frames, zero=True)
     names, cameras, poses = posed_model_images(reference_sfm)
     queries = names
     if max_queries is not None and max_queries < len(names):
@@ -383,7 +458,7 @@ def main_from_model(
     topk, similarity = candidates_by_name(queries, names, global_descriptors, num_candidates,
                                           neighbour_mask(queries, names, exclude_frames))
     return label_pairs(queries, names, topk, similarity, cameras, poses, features, output,
-                       matcher or default_matcher(), matches, tau2, min_score)
+                       matcher, matches, tau2, min_score)
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -415,19 +490,34 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return args
 
 
+@command
 def cli(argv: Sequence[str] | None = None) -> Path:
-    """Entry point of `python -m gcsa_hloc.ground_truth`; bad input exits with one line."""
+    """Entry point of `python -m gcsa_hloc.ground_truth`; bad input exits with one line.
+    Flags, paths, sessions and the model are checked before any matching starts."""
     args = parse_args(argv)
-    try:
-        if args.reference_sfm is not None:
-            return main_from_model(args.reference_sfm, args.global_descriptors, args.features,
-                                   args.output, args.num_candidates, args.max_queries,
-                                   args.matcher, args.matches, args.seed, args.exclude_frames)
-        return main(args.scene, args.global_descriptors, args.features, args.output, args.mode,
-                    args.num_candidates, args.max_queries, args.matcher or "aliked+lightglue",
-                    args.matches, args.seed, args.map_session, args.query_sessions)
-    except (ValueError, KeyError, FileNotFoundError) as err:  # FormatError is a ValueError
-        raise SystemExit(f"error: {err.args[0] if err.args else err}") from err
+    positive("--num_candidates", args.num_candidates)
+    positive("--max_queries", args.max_queries)
+    positive("--exclude_frames", args.exclude_frames, zero=True)
+    existing_dir("--scene", args.scene)
+    existing_dir("--reference_sfm", args.reference_sfm)
+    for path in args.global_descriptors:
+        existing_file("--global_descriptors", path)
+    existing_file("--features", args.features)
+    inputs = [args.features, *args.global_descriptors]
+    output_file("--output", args.output, inputs + [args.matches])
+    check_h5_output("--matches", args.matches, inputs + [args.output])
+    if args.scene is not None:
+        capture = Capture(args.scene)
+        check_sessions(capture, [args.map_session], "--map_session")
+        if args.mode == "val":
+            check_sessions(capture, args.query_sessions, "--query_sessions")
+    if args.reference_sfm is not None:
+        return main_from_model(args.reference_sfm, args.global_descriptors, args.features,
+                               args.output, args.num_candidates, args.max_queries,
+                               args.matcher, args.matches, args.seed, args.exclude_frames)
+    return main(args.scene, args.global_descriptors, args.features, args.output, args.mode,
+                args.num_candidates, args.max_queries, args.matcher or "aliked+lightglue",
+                args.matches, args.seed, args.map_session, args.query_sessions)
 
 
 def split_labels(labels: Path, fit: Path, select: Path, select_fraction: float, seed: int

@@ -15,7 +15,7 @@ So hloc's own scripts (and `pipelines/hloc_example.py`) run on it as on Aachen o
 Database images are the map session's (names start with `<map_session>/`, hloc's `db_prefix`),
 queries those of the query sessions with ground truth (default: every `query_val*` session).
 The export is written to a temporary folder and renamed on success; an existing export is kept
-unless `overwrite`.
+unless `overwrite`, and a folder that is not an export (or holds the scene) is never replaced.
 """
 from __future__ import annotations
 
@@ -28,7 +28,9 @@ import pycolmap
 
 from . import logger
 from .capture import Capture, reconstruction_from_images
-from .io import FormatError, atomic_path
+from .errors import UserError, command, existing_dir, output_dir
+from .ground_truth import check_sessions
+from .io import atomic_path
 from .localize import write_results
 
 QUERY_LIST = "queries/queries_with_intrinsics.txt"
@@ -43,6 +45,18 @@ def query_line(name: str, camera: pycolmap.Camera) -> str:
     return f"{name} {camera.model_name} {camera.width} {camera.height} {params}"
 
 
+def check_output(flag: str, output: Path, scene: Path) -> None:
+    """Refuse an output that is a file, holds the scene, or is a non-empty folder other than an
+    export (the export replaces its folder as a whole)."""
+    output = Path(output)
+    output_dir(flag, output)
+    if output.resolve() in (Path(scene).resolve(), *Path(scene).resolve().parents):
+        raise UserError(f"{flag}: {output} holds the scene {scene}; writing it would replace it.")
+    if output.is_dir() and any(output.iterdir()) and not (output / REFERENCE).is_dir():
+        raise UserError(f"{flag}: {output} is a folder that is not an hloc export (no "
+                        f"{REFERENCE}/); it would be replaced as a whole. Give a new folder.")
+
+
 def main(
     scene: Path,
     output: Path,
@@ -50,26 +64,28 @@ def main(
     query_sessions: Sequence[str] | None = None,
     overwrite: bool = False,
 ) -> Path:
-    """Write the hloc layout of `scene` (module docstring) into `output`; returns `output`."""
+    """Write the hloc layout of `scene` (module docstring) into `output`; returns `output`.
+    Unknown sessions (UnknownNameError), sessions without ground truth or posed images and
+    an output that must not be replaced (`check_output`) are refused before anything is
+    written."""
     output = Path(output)
+    existing_dir("scene", scene)
+    check_output("output", output, scene)
     if (output / REFERENCE / "images.bin").exists() and (output / QUERY_GT).exists() \
             and not overwrite:
         logger.info("hloc export %s exists; nothing to do.", output)
         return output
     capture = Capture(Path(scene))
-    if map_session not in capture.session_ids:
-        raise FormatError(f"{scene} has no session {map_session!r} (found {capture.session_ids}).")
+    check_sessions(capture, [map_session], "map_session")
     if query_sessions is None:
         query_sessions = [s for s in capture.session_ids if s.startswith("query_val")]
-    missing = [s for s in query_sessions if s not in capture.session_ids]
-    if missing:
-        raise FormatError(f"{scene} has no session(s) {missing} (found {capture.session_ids}).")
+    check_sessions(capture, query_sessions, "query_sessions")
     no_gt = [s for s in query_sessions if not capture.session(s).ground_truth_available()]
     if no_gt:
-        raise FormatError(f"Query session(s) {no_gt} have no ground truth to export.")
+        raise UserError(f"Query session(s) {no_gt} of {scene} have no ground truth to export.")
     db = [r for r in capture.session(map_session).images() if r.cam_to_world is not None]
     if not db:
-        raise FormatError(f"The session {map_session} of {scene} has no image with a known pose.")
+        raise UserError(f"The session {map_session} of {scene} has no image with a known pose.")
     queries = [r for s in query_sessions for r in capture.session(s).query_images()
                if r.cam_to_world is not None]
     with atomic_path(output) as tmp:
@@ -88,15 +104,23 @@ def main(
     return output
 
 
-if __name__ == "__main__":
+@command
+def cli(argv: Sequence[str] | None = None) -> Path:
+    """Entry point of `python -m gcsa_hloc.hloc_export`; bad input exits with one error line."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scene", type=Path, required=True, help="LaMAR scene (holds sessions/)")
     parser.add_argument("--output", type=Path, required=True, help="hloc dataset folder")
     parser.add_argument("--map_session", default="map")
     parser.add_argument("--query_sessions", nargs="+", help="default: every query_val* session")
     parser.add_argument("--overwrite", action="store_true")
-    args = parser.parse_args()
-    try:
-        main(args.scene, args.output, args.map_session, args.query_sessions, args.overwrite)
-    except (ValueError, KeyError, FileNotFoundError) as err:  # FormatError is a ValueError
-        raise SystemExit(f"error: {err.args[0] if err.args else err}") from err
+    args = parser.parse_args(argv)
+    existing_dir("--scene", args.scene)
+    check_output("--output", args.output, args.scene)
+    capture = Capture(args.scene)
+    check_sessions(capture, [args.map_session], "--map_session")
+    check_sessions(capture, args.query_sessions or [], "--query_sessions")
+    return main(args.scene, args.output, args.map_session, args.query_sessions, args.overwrite)
+
+
+if __name__ == "__main__":
+    cli()

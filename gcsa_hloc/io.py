@@ -10,20 +10,28 @@ output folder neither lose items nor read a file in the middle of an append.
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import glob
+import io
 import os
+import resource
 import secrets
 import shutil
 import socket
 import time
+import zipfile
 from pathlib import Path
-from typing import Iterable, Iterator, Sequence
+from typing import TYPE_CHECKING, Callable, Iterable, Iterator, Sequence
 
 import h5py
 import numpy as np
 
-from .errors import FormatError, MissingInputError, UserError
+from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, existing_file,
+                     output_file)
+
+if TYPE_CHECKING:
+    import pycolmap
 
 
 TMP_SUFFIX = ".tmp"
@@ -61,8 +69,41 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
         if tmp.is_dir() and path.is_dir():
             _remove(path)
         os.replace(tmp, path)
+    except OSError as err:
+        if err.filename is None and err.errno is not None:  # a write error names no file
+            raise OSError(err.errno, err.strerror, str(path)) from err
+        raise
     finally:
         _remove(tmp)
+
+
+def ensure_space(path: Path | str, nbytes: int) -> None:
+    """Raise the OSError a write of about `nbytes` more to `path` would meet (a full disk, a
+    file size limit), before HDF5 meets it: HDF5 cannot report a failed write cleanly, it
+    leaves a broken file and crashes on cleanup. Allows for HDF5's own overhead."""
+    path = Path(path)
+    need = 2 * nbytes + (1 << 20)
+    folder = next(p for p in path.parents if p.exists())  # the step may not have made it yet
+    free = shutil.disk_usage(folder).free
+    if free < need:
+        raise OSError(errno.ENOSPC, f"No space left on device ({free >> 20} MiB free, about "
+                      f"{need >> 20} MiB needed)", str(path))
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    size = path.stat().st_size if path.exists() else 0
+    if limit != resource.RLIM_INFINITY and size + need > limit:
+        raise OSError(errno.EFBIG, f"File too large (the file size limit is {limit} bytes)",
+                      str(path))
+
+
+def write_h5(path: Path | str, fill: Callable[[h5py.File], None]) -> Path:
+    """Write a whole h5 file atomically: `fill` builds it in memory, and its bytes are then
+    written as any file's, so that a full disk is one OSError naming `path`."""
+    buffer = io.BytesIO()
+    with h5py.File(buffer, "w", libver="latest") as fd:
+        fill(fd)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(buffer.getbuffer())
+    return Path(path)
 
 
 @contextlib.contextmanager
@@ -145,8 +186,10 @@ def read_global_descriptors(
     """Read (names, float32 (N, D)) from one or several hloc global-feature files.
 
     As in hloc, a name present in several files is taken from the last one. With `names`, a
-    missing name raises a KeyError that names it and the files searched. `listed` maps a path
-    to its `list_h5_names`, so that a caller who listed a file already does not list it again.
+    missing name raises an UnknownNameError (a KeyError) that names it and the files searched;
+    an image without a `key` dataset (e.g. a local features file) a FormatError. `listed` maps
+    a path to its `list_h5_names`, so that a caller who listed a file already does not list it
+    again.
     """
     if isinstance(paths, (str, Path)):
         paths = [paths]
@@ -155,26 +198,34 @@ def read_global_descriptors(
     name2file: dict[str, Path] = {}
     for p in paths:
         if not p.exists():
-            raise FileNotFoundError(f"Global descriptor file {p} does not exist.")
+            raise MissingInputError(f"Global descriptor file {p} does not exist.")
         name2file.update(dict.fromkeys(listed[p] if p in listed else list_h5_names(p), p))
     if names is None:
         names = sorted(name2file)
     missing = [n for n in names if n not in name2file]
     if missing:
-        raise KeyError(
-            f"{len(missing)} image(s) missing from {', '.join(map(str, paths))}, "
-            f"e.g. {missing[:3]}"
+        raise UnknownNameError(
+            f"{len(missing)} image(s) missing from the global descriptors "
+            f"{', '.join(map(str, paths))}, e.g. {missing[:3]}"
         )
     if len(names) == 0:
         return list(names), np.zeros((0, 0), np.float32)
     with contextlib.ExitStack() as stack:  # low-level reads: no Python object per group
         fids = {p: stack.enter_context(opened_h5(p)).id
                 for p in dict.fromkeys(name2file[n] for n in names)}
-        shape = h5py.h5d.open(fids[name2file[names[0]]], f"{names[0]}/{key}".encode()).shape
+
+        def dataset(name: str) -> h5py.h5d.DatasetID:
+            try:
+                return h5py.h5d.open(fids[name2file[name]], f"{name}/{key}".encode())
+            except KeyError:
+                raise FormatError(f"Image {name} in {name2file[name]} has no '{key}' dataset "
+                                  "(is it a global descriptor file?).") from None
+
+        shape = dataset(names[0]).shape
         desc = np.empty((len(names), *shape), np.float32)
         other_shapes = set()
         for i, n in enumerate(names):
-            dset = h5py.h5d.open(fids[name2file[n]], f"{n}/{key}".encode())
+            dset = dataset(n)
             if dset.shape != shape:
                 other_shapes.add(dset.shape)
             elif not other_shapes and len(shape) == 1:
@@ -207,14 +258,25 @@ def write_global_descriptors(
             output.add(name, datasets)
 
 
+def image_group(fd: h5py.File, name: str, keys: Sequence[str]) -> h5py.Group:
+    """The group of image `name` in an open hloc file, holding the datasets `keys`:
+    UnknownNameError if the image is absent, FormatError if a dataset is, naming file and image.
+    """
+    group = fd.get(name)
+    if not isinstance(group, h5py.Group):
+        raise UnknownNameError(f"Image {name} is not in the features file {fd.filename}.")
+    for key in keys:
+        if not isinstance(group.get(key), h5py.Dataset):
+            raise FormatError(f"Image {name} in {fd.filename} has no '{key}' dataset.")
+    return group
+
+
 def read_keypoints(
     path: Path | str, name: str, return_uncertainty: bool = False
 ) -> np.ndarray | tuple[np.ndarray, float | None]:
     """Keypoints (N, 2) of image `name` in hloc's pixel convention (top-left centre at 0)."""
     with opened_h5(path) as fd:
-        if name not in fd:
-            raise KeyError(f"Image {name} is not in the features file {path}.")
-        dset = fd[name]["keypoints"]
+        dset = image_group(fd, name, ("keypoints",))["keypoints"]
         kp = dset.__array__()
         unc = dset.attrs.get("uncertainty")
     if return_uncertainty:
@@ -225,9 +287,7 @@ def read_keypoints(
 def read_local_features(path: Path | str, name: str) -> dict[str, np.ndarray]:
     """All datasets of image `name` in an hloc features file, descriptors as stored (D, N)."""
     with opened_h5(path) as fd:
-        if name not in fd:
-            raise KeyError(f"Image {name} is not in the features file {path}.")
-        return {k: v.__array__() for k, v in fd[name].items()}
+        return {k: v.__array__() for k, v in image_group(fd, name, ()).items()}
 
 
 def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
@@ -241,7 +301,8 @@ def names_to_pair_old(name0: str, name1: str) -> str:
 
 
 def find_pair(hfile: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
-    """Key of (name0, name1) in an open matches file and whether it is stored reversed."""
+    """Key of (name0, name1) in an open matches file and whether it is stored reversed;
+    UnknownNameError naming the pair and the file if it is not there."""
     for key, reverse in (
         (names_to_pair(name0, name1), False),
         (names_to_pair(name1, name0), True),
@@ -250,7 +311,8 @@ def find_pair(hfile: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
     ):
         if key in hfile:
             return key, reverse
-    raise KeyError(f"Pair ({name0}, {name1}) is not in the matches file {hfile.filename}.")
+    raise UnknownNameError(
+        f"Pair ({name0}, {name1}) is not in the matches file {hfile.filename}.")
 
 
 def output_path(path: Path | str | None, export_dir: Path | str | None, conf: dict, what: str
@@ -259,7 +321,7 @@ def output_path(path: Path | str | None, export_dir: Path | str | None, conf: di
     if path is not None:
         return Path(path)
     if export_dir is None:
-        raise ValueError(f"Give either export_dir or {what}.")
+        raise UserError(f"Give either export_dir or {what}.")
     return Path(export_dir) / f"{conf['output']}.h5"
 
 
@@ -271,10 +333,7 @@ def opened_h5(h5: Path | str | h5py.File) -> Iterator[h5py.File]:
         yield h5
         return
     path = Path(h5)
-    if not path.exists():
-        raise MissingInputError(f"{path} does not exist.")
-    if not path.is_file():
-        raise UserError(f"{path} is not a file but a folder.")
+    existing_file(None, path)
     with locked(path, shared=True):
         try:
             fd = h5py.File(str(path), "r", libver="latest")
@@ -292,8 +351,12 @@ def read_matches(h5: Path | str | h5py.File, name0: str, name1: str
     `h5` may be an open file, so that reading many pairs opens it once."""
     with opened_h5(h5) as fd:
         key, reverse = find_pair(fd, name0, name1)
-        matches = fd[key]["matches0"].__array__()
-        scores = fd[key]["matching_scores0"].__array__()
+        group = fd[key]
+        dsets = [group.get(k) for k in ("matches0", "matching_scores0")]
+        if not all(isinstance(d, h5py.Dataset) for d in dsets):
+            raise FormatError(f"Pair ({name0}, {name1}) in {fd.filename} lacks the "
+                              "'matches0' / 'matching_scores0' datasets.")
+        matches, scores = (d.__array__() for d in dsets)
     idx = np.where(matches != -1)[0]
     matches = np.stack([idx, matches[idx]], -1).astype(np.int64)
     if reverse:
@@ -301,18 +364,36 @@ def read_matches(h5: Path | str | h5py.File, name0: str, name1: str
     return matches, scores[idx]
 
 
+def text_lines(path: Path | str) -> Iterator[tuple[int, str]]:
+    """(line number, line) of a UTF-8 text file: MissingInputError if it does not exist,
+    UserError for a folder, FormatError naming file:line for bytes that are not text."""
+    path = Path(path)
+    if not path.exists():
+        raise MissingInputError(f"{path} does not exist.")
+    if not path.is_file():
+        raise UserError(f"{path} is not a file but a folder.")
+    lineno = 0
+    try:
+        with open(path, "r", encoding="utf-8") as fd:
+            for lineno, line in enumerate(fd, 1):
+                if "\0" in line:
+                    raise UnicodeError
+                yield lineno, line
+    except UnicodeError:
+        raise FormatError(f"{path}:{lineno + 1}: not a text file (binary data).") from None
+
+
 def read_pairs(path: Path | str) -> list[tuple[str, str]]:
     """Pairs from an hloc pairs file; a malformed line raises FormatError naming file:line."""
     pairs = []
-    with open(path, "r") as fd:
-        for lineno, line in enumerate(fd, 1):
-            tokens = line.split()
-            if len(tokens) != 2:
-                raise FormatError(
-                    f"{path}:{lineno}: expected two image names separated by a space, "
-                    f"got {len(tokens)} token(s): {line.rstrip()!r}"
-                )
-            pairs.append((tokens[0], tokens[1]))
+    for lineno, line in text_lines(path):
+        tokens = line.split()
+        if len(tokens) != 2:
+            raise FormatError(
+                f"{path}:{lineno}: expected two image names separated by a space, "
+                f"got {len(tokens)} token(s): {line.rstrip()!r}"
+            )
+        pairs.append((tokens[0], tokens[1]))
     return pairs
 
 
@@ -353,14 +434,52 @@ def write_top_pairs(pairs: Path | str, ks: Iterable[int]) -> dict[int, Path]:
     return out
 
 
+def read_npz(path: Path | str, what: str = "file") -> dict[str, np.ndarray]:
+    """All arrays of an .npz (no pickles): MissingInputError, UserError for a folder, FormatError
+    naming the file if it is not a readable .npz (text, truncated, pickled)."""
+    path = Path(path)
+    if not path.exists():
+        raise MissingInputError(f"The {what} {path} does not exist.")
+    if not path.is_file():
+        raise UserError(f"The {what} {path} is not a file but a folder.")
+    try:
+        with open(path, "rb") as fd:
+            data = np.load(fd, allow_pickle=False)
+            if not isinstance(data, np.lib.npyio.NpzFile):
+                raise ValueError("a single .npy array, not an .npz archive")
+            return {k: data[k] for k in data.files}
+    except (ValueError, EOFError, OSError, zipfile.BadZipFile) as err:
+        reason = str(err).split(". ")[0].rstrip(".") or type(err).__name__
+        raise FormatError(f"The {what} {path} is not a readable .npz file (truncated or another "
+                          f"format?): {reason}.") from None
+
+
+def read_model(path: Path | str, what: str = "Reference model") -> pycolmap.Reconstruction:
+    """A pycolmap.Reconstruction read from a COLMAP model folder (binary or text):
+    MissingInputError, UserError for a file, FormatError naming the folder if no model is there
+    or its files are not readable."""
+    import pycolmap  # here: most readers and writers need no COLMAP
+
+    path = Path(path)
+    if not path.exists():
+        raise MissingInputError(f"{what} {path} does not exist.")
+    if not path.is_dir():
+        raise UserError(f"{what} {path} is not a folder (a COLMAP model is a folder holding "
+                        "cameras, images and points3D .bin or .txt files).")
+    try:
+        return pycolmap.Reconstruction(path)
+    except (ValueError, RuntimeError, MemoryError) as err:
+        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise FormatError(f"{what} {path} is not a readable COLMAP model: {reason}") from None
+
+
 def read_image_list(path: Path | str) -> list[str]:
     """First token of every line of an hloc image list; blank and `#` lines skipped."""
     names = []
-    with open(path, "r") as fd:
-        for line in fd:
-            line = line.strip()
-            if line and not line.startswith("#"):
-                names.append(line.split()[0])
+    for _, line in text_lines(path):
+        line = line.strip()
+        if line and not line.startswith("#"):
+            names.append(line.split()[0])
     return names
 
 
@@ -402,8 +521,10 @@ class H5Appender:
 
     def __enter__(self) -> H5Appender:
         if self.path.exists() and not self.overwrite:
-            with locked(self.path, shared=True), h5py.File(str(self.path), "r") as fd:
+            with opened_h5(self.path) as fd:
                 self.done = {n for n, keys in h5_items(fd).items() if self.required <= keys}
+        elif self.path.exists():
+            check_h5_output(None, self.path)
         return self
 
     def __exit__(self, exc_type, *args) -> None:
@@ -421,6 +542,8 @@ class H5Appender:
         """Write the queued items (under the lock, file closed afterwards)."""
         if not self.buffer:
             return
+        ensure_space(self.path, sum(np.asarray(v).nbytes + 4096 for _, datasets, _ in self.buffer
+                                    for v in datasets.values()))
         with locked(self.path), h5py.File(str(self.path), "a") as fd:
             for name, datasets, attrs in self.buffer:
                 if name in fd:
@@ -437,3 +560,21 @@ class H5Appender:
                 self.written += 1
         self.buffer.clear()
         self._last_flush = time.monotonic()
+
+
+def check_h5_output(flag: str | None, path: Path | str | None,
+                    inputs: Sequence[Path | str | None] = ()) -> None:
+    """Refuse an h5 output path (appended to in place) that `errors.output_file` refuses, or
+    that exists but is not a readable HDF5 file (a text file, a truncated file); the message
+    names `flag` if given."""
+    if path is None:
+        return
+    prefix = f"{flag}: " if flag else ""
+    output_file(flag or "output", path, inputs)
+    if Path(path).exists():
+        try:
+            with opened_h5(path):
+                pass
+        except UserError as err:
+            raise type(err)(f"{prefix}{str(err).rstrip('.')}; remove it or give another "
+                            "output path.") from None

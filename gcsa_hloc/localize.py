@@ -31,10 +31,12 @@ from tqdm import tqdm
 
 from . import logger
 from .capture import Capture, camera_from_params, reconstruction_from_images
+from .errors import (UnknownNameError, UserError, command, existing_dir, existing_file,
+                     output_dir, output_file, positive)
 from .features import read_keypoints
 from .geometry import invert_pose, pose_matrix, pose_to_qvec_tvec
-from .ground_truth import match_sampson_errors
-from .io import FormatError, atomic_path, pairs_to_retrieval, read_pairs
+from .ground_truth import check_sessions, match_sampson_errors
+from .io import FormatError, atomic_path, pairs_to_retrieval, read_model, read_pairs, text_lines
 from .matching import read_matches_flat, unique_pairs
 
 MULTIPLIER_SINGLE = 3.0  # LaMAR pnp_error_multiplier, single images
@@ -53,7 +55,9 @@ class Query:
 
 
 def queries_from_capture(capture: Capture, session_ids: Sequence[str]) -> list[Query]:
-    """Queries (queries.txt keys, rigs expanded to cameras) of LaMAR sessions."""
+    """Queries (queries.txt keys, rigs expanded to cameras) of LaMAR sessions;
+    UnknownNameError naming the scene and its sessions for an unknown session id."""
+    check_sessions(capture, session_ids, "query_sessions")
     out = []
     for sid in session_ids:
         session = capture.session(sid)
@@ -65,18 +69,20 @@ def queries_from_capture(capture: Capture, session_ids: Sequence[str]) -> list[Q
 
 
 def read_queries_with_intrinsics(path: Path) -> list[Query]:
-    """hloc's query list `name MODEL W H p...`; FormatError naming file:line."""
+    """hloc's query list `name MODEL W H p...`; FormatError naming file:line, also for a list
+    without any query."""
     out = []
-    with open(path) as fd:
-        for lineno, line in enumerate(fd, 1):
-            tokens = line.split()
-            if not tokens or tokens[0].startswith("#"):
-                continue
-            try:
-                camera = camera_from_params(tokens[1:])
-            except ValueError as e:
-                raise FormatError(f"{path}:{lineno}: query {tokens[0]}: {e}") from None
-            out.append(Query(tokens[0], camera))
+    for lineno, line in text_lines(path):
+        tokens = line.split()
+        if not tokens or tokens[0].startswith("#"):
+            continue
+        try:
+            camera = camera_from_params(tokens[1:])
+        except ValueError as e:
+            raise FormatError(f"{path}:{lineno}: query {tokens[0]}: {e}") from None
+        out.append(Query(tokens[0], camera))
+    if not out:
+        raise FormatError(f"{path}: no query (expected lines 'name MODEL W H params...').")
     return out
 
 
@@ -86,12 +92,26 @@ def quiet_colmap() -> None:
 
 
 def load_model(reference: pycolmap.Reconstruction | Path) -> pycolmap.Reconstruction:
-    """A COLMAP model: `reference` itself, or read from its folder."""
+    """A COLMAP model: `reference` itself, or read from its folder (`io.read_model`: user
+    errors naming the folder)."""
     if isinstance(reference, pycolmap.Reconstruction):
         return reference
-    if not Path(reference).is_dir():
-        raise FileNotFoundError(f"Reference model {reference} does not exist.")
-    return pycolmap.Reconstruction(Path(reference))
+    return read_model(reference)
+
+
+def check_sfm_dir(flag: str, path: Path, inputs: Sequence[Path] = ()) -> None:
+    """Refuse an output model folder that is a file, holds one of `inputs`, or is an existing
+    non-empty folder that is not a triangulation output: it is replaced as a whole."""
+    path = Path(path)
+    output_dir(flag, path)
+    for other in inputs:
+        if other is not None and path.resolve() in (Path(other).resolve(),
+                                                    *Path(other).resolve().parents):
+            raise UserError(f"{flag}: {path} holds the input {other}; writing it would "
+                            "replace it.")
+    if path.is_dir() and any(path.iterdir()) and not (path / "database.db").exists():
+        raise UserError(f"{flag}: {path} is a folder that is not a triangulation output "
+                        "(no database.db); it would be replaced as a whole. Give a new folder.")
 
 
 def _write_database(
@@ -146,14 +166,15 @@ def triangulate(
     an inlier if its Sampson error is below `max_error` x the larger keypoint uncertainty of
     the pair. `options` override fields of pycolmap.IncrementalPipelineOptions.
     """
-    rec = load_model(reference)
     sfm_dir = Path(sfm_dir)
+    check_sfm_dir("sfm_dir", sfm_dir, [pairs, features, matches])
+    rec = load_model(reference)
     images = {im.name: im for im in rec.images.values()}
     pair_list = unique_pairs(read_pairs(pairs))
     unknown = sorted({n for p in pair_list for n in p} - set(images))
     if unknown:
-        raise KeyError(f"{len(unknown)} image(s) of {pairs} are not in the reference model, "
-                       f"e.g. {unknown[:3]}")
+        raise UnknownNameError(f"{len(unknown)} image(s) of {pairs} are not in the reference "
+                               f"model, e.g. {unknown[:3]}")
     pair_list = [p for p in pair_list if p[0] != p[1]]
     names = sorted({n for p in pair_list for n in p})
     keypoints = read_keypoints(features, names)
@@ -251,8 +272,9 @@ def localize(
     """Poses of the queries: {name: {cam_to_world (4, 4), num_inliers, num_matches}}.
 
     Only localized queries appear. `retrieval` maps a query to its retrieved map images (those
-    absent from the model are dropped); a query without retrieved images is not localized; a
-    retrieval query without a camera in `queries` is an error. With `rig`, the cameras of one
+    absent from the model are dropped, but not all of them); a query without retrieved images
+    is not localized; a retrieval query without a camera in `queries` is an error. With `rig`,
+    the cameras of one
     rig frame (same device_id and timestamp) are localized together (generalised absolute
     pose) and every camera of the frame gets the rig pose composed with its calibration;
     other queries go one by one. RANSAC threshold: `multiplier` (default 3.0 single, 1.0 rig)
@@ -261,17 +283,22 @@ def localize(
     by_name = {q.name: q for q in queries}
     unknown = sorted(set(retrieval) - set(by_name))
     if unknown:
-        raise KeyError(f"{len(unknown)} retrieval query image(s) have no known camera (not in "
-                       f"the query list), e.g. {unknown[:3]}")
+        raise UnknownNameError(f"{len(unknown)} retrieval query image(s) have no known camera "
+                               f"(not in the query list), e.g. {unknown[:3]}")
     model_images = {im.name: im for im in reconstruction.images.values()}
     qnames = [q.name for q in queries if retrieval.get(q.name)]
-    pairs, dropped = [], 0
+    pairs, dropped = [], []
     for q in qnames:
         dbs = [d for d in retrieval[q] if d in model_images]
-        dropped += len(retrieval[q]) - len(dbs)
+        dropped += [d for d in retrieval[q] if d not in model_images]
         pairs += [(q, d) for d in dbs]
+    if dropped and not pairs:
+        raise UnknownNameError(f"None of the {len(dropped)} retrieved image(s) is in the "
+                               f"reference model, e.g. {dropped[:3]}: pairs and model do not "
+                               "belong together.")
     if dropped:
-        logger.warning("%d retrieved image(s) are not in the model and were dropped.", dropped)
+        logger.warning("%d retrieved image(s) are not in the model and were dropped, e.g. %s.",
+                       len(dropped), dropped[:3])
     keypoints = read_keypoints(features, qnames)
     corr = _correspondences(reconstruction, model_images, qnames, keypoints, pairs, matches)
     results: dict[str, dict] = {}
@@ -329,15 +356,29 @@ def write_results(path: Path, results: Mapping[str, dict]) -> None:
 
 
 def read_results(path: Path) -> dict[str, np.ndarray]:
-    """{name: cam_to_world} from an hloc results file (`name qw qx qy qz tx ty tz`, cam_from_world)."""
+    """{name: cam_to_world} from an hloc results file (`name qw qx qy qz tx ty tz`,
+    cam_from_world); FormatError naming file:line. A file without any pose (no query was
+    localized, or emptied) is read as such, with a warning."""
     poses = {}
-    for lineno, line in enumerate(Path(path).read_text().splitlines(), 1):
+    for lineno, line in text_lines(path):
         tokens = line.split()
         if not tokens:
             continue
         if len(tokens) != 8:
-            raise FormatError(f"{path}:{lineno}: expected a name and 7 numbers, got {line!r}")
-        poses[tokens[0]] = invert_pose(pose_matrix(np.array(tokens[1:5], float), np.array(tokens[5:], float)))
+            raise FormatError(f"{path}:{lineno}: expected a name and 7 numbers, "
+                              f"got {line.rstrip()!r}")
+        try:
+            numbers = np.array(tokens[1:], float)
+        except ValueError:
+            numbers = np.array([np.nan])
+        if not np.isfinite(numbers).all() or not np.linalg.norm(numbers[:4]) > 0:
+            raise FormatError(f"{path}:{lineno}: expected a non-zero quaternion and a "
+                              f"translation, 7 finite numbers, got {line.rstrip()!r}")
+        poses[tokens[0]] = invert_pose(pose_matrix(numbers[:4] / np.linalg.norm(numbers[:4]),
+                                                   numbers[4:]))
+    if not poses:
+        logger.warning("The results file %s holds no pose: no query of it counts as localized.",
+                       path)
     return poses
 
 
@@ -350,7 +391,8 @@ def lamar_poses(results: Mapping[str, dict], queries: Sequence[Query]
         if q.name not in results:
             continue
         if q.timestamp is None or q.device_id is None:
-            raise ValueError(f"Query {q.name} has no LaMAR timestamp/device id.")
+            raise UserError(f"Query {q.name} has no LaMAR timestamp/device id (LaMAR poses "
+                            "need the queries of a LaMAR scene).")
         res = results[q.name]
         pose = res["cam_to_world"]
         if q.rig_from_cam is not None:
@@ -399,21 +441,35 @@ def main(
     """Localize the queries against a triangulated model and write hloc results (+ LaMAR).
 
     `queries` is an hloc query list with intrinsics or `Query` objects (e.g.
-    `queries_from_capture`); `retrieval` an hloc pairs file (query, map image).
+    `queries_from_capture`); `retrieval` an hloc pairs file (query, map image). Inputs are
+    read and checked before any pose is estimated.
     """
+    positive("ransac_multiplier", ransac_multiplier)
+    for flag, path in (("retrieval", retrieval), ("features", features), ("matches", matches)):
+        existing_file(flag, path)
+    inputs = [retrieval, features, matches, queries if isinstance(queries, (str, Path)) else None]
+    output_file("results", results, inputs)
+    output_file("lamar_output", lamar_output, inputs + [results])
     rec = load_model(reference_sfm)
+    if not rec.num_images():
+        raise UserError(f"The reference model {reference_sfm} has no image.")
     if isinstance(queries, (str, Path)):
         queries = read_queries_with_intrinsics(Path(queries))
+    if lamar_output is not None and any(q.timestamp is None for q in queries):
+        raise UserError("LaMAR poses (lamar_output) need the queries of a LaMAR scene, not a "
+                        "query list.")
     retrieval_dict = pairs_to_retrieval(read_pairs(retrieval))
     res = localize(rec, queries, retrieval_dict, features, matches, ransac_multiplier, rig, seed)
+    lamar = None if lamar_output is None else lamar_poses(res, queries)
     write_results(results, res)
-    if lamar_output is not None:
-        write_lamar_poses(lamar_output, lamar_poses(res, queries))
+    if lamar is not None:
+        write_lamar_poses(lamar_output, lamar)
     logger.info("Localized %d of %d query images -> %s", len(res), len(queries), results)
     return Path(results)
 
 
-if __name__ == "__main__":
+def parser() -> argparse.ArgumentParser:
+    """The command line of `python -m gcsa_hloc.localize` (subcommands triangulate, localize)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     tri = sub.add_parser("triangulate", help="triangulate the map of a LaMAR scene")
@@ -436,18 +492,53 @@ if __name__ == "__main__":
     loc.add_argument("--lamar_output", type=Path)
     loc.add_argument("--ransac_multiplier", type=float)
     loc.add_argument("--rig", action="store_true", help="generalised absolute pose per rig")
-    args = parser.parse_args()
+    return parser
+
+
+@command
+def cli(argv: Sequence[str] | None = None) -> Path | pycolmap.Reconstruction:
+    """Entry point of `python -m gcsa_hloc.localize`; bad input exits with one error line.
+    Flags, paths, sessions and the model are checked before any work."""
+    p = parser()
+    args = p.parse_args(argv)
+    inputs = [args.pairs if args.command == "triangulate" else args.retrieval, args.features,
+              args.matches]
+    for flag, path in zip(("--pairs" if args.command == "triangulate" else "--retrieval",
+                           "--features", "--matches"), inputs):
+        existing_file(flag, path)
     if args.command == "triangulate":
+        positive("--max_error", args.max_error)
+        existing_dir("--scene", args.scene)
+        check_sfm_dir("--sfm_dir", args.sfm_dir, [*inputs, args.scene])
         cap = Capture(args.scene)
+        check_sessions(cap, [args.map_session], "--map_session")
         records = [r for r in cap.session(args.map_session).images() if r.cam_to_world is not None]
-        triangulate(args.sfm_dir, reconstruction_from_images(records), cap.sessions_dir,
-                    args.pairs, args.features, args.matches, args.max_error)
+        if not records:
+            raise UserError(f"--map_session: the session {args.map_session} of {args.scene} has "
+                            "no image with a known pose.")
+        return triangulate(args.sfm_dir, reconstruction_from_images(records), cap.sessions_dir,
+                           args.pairs, args.features, args.matches, args.max_error)
+    if (args.queries is None) == (args.scene is None):
+        p.error("give either --queries or --scene with --query_sessions")
+    if args.scene is not None and not args.query_sessions:
+        p.error("--scene needs --query_sessions")
+    if args.lamar_output is not None and args.queries is not None:
+        p.error("--lamar_output needs --scene (LaMAR timestamps and devices)")
+    positive("--ransac_multiplier", args.ransac_multiplier)
+    existing_dir("--reference_sfm", args.reference_sfm)
+    existing_file("--queries", args.queries)
+    existing_dir("--scene", args.scene)
+    output_file("--results", args.results, [*inputs, args.queries])
+    output_file("--lamar_output", args.lamar_output, [*inputs, args.results])
+    if args.scene is not None:
+        cap = Capture(args.scene)
+        check_sessions(cap, args.query_sessions, "--query_sessions")
+        queries = queries_from_capture(cap, args.query_sessions)
     else:
-        if (args.queries is None) == (args.scene is None):
-            parser.error("give either --queries or --scene with --query_sessions")
-        if args.scene is not None and not args.query_sessions:
-            parser.error("--scene needs --query_sessions")
-        qs = args.queries if args.queries else queries_from_capture(Capture(args.scene),
-                                                                    args.query_sessions)
-        main(args.reference_sfm, qs, args.retrieval, args.features, args.matches, args.results,
-             args.ransac_multiplier, args.rig, args.lamar_output)
+        queries = args.queries
+    return main(args.reference_sfm, queries, args.retrieval, args.features, args.matches,
+                args.results, args.ransac_multiplier, args.rig, args.lamar_output)
+
+
+if __name__ == "__main__":
+    cli()

@@ -27,9 +27,11 @@ import torch
 from tqdm import tqdm
 
 from . import logger
-from .features import device, hloc_module, lightglue_module, read_features
-from .io import (FormatError, H5Appender, list_h5_names, names_to_pair, names_to_pair_old,
-                 opened_h5, read_matches, read_pairs)
+from .errors import (MissingInputError, UnknownNameError, UserError, command, existing_file,
+                     output_dir)
+from .features import check_known_conf, device, hloc_module, lightglue_module, read_features
+from .io import (FormatError, H5Appender, check_h5_output, list_h5_names, names_to_pair,
+                 names_to_pair_old, opened_h5, read_matches, read_pairs)
 
 confs = {
     "aliked+lightglue": {
@@ -60,6 +62,13 @@ confs = {
 DEFAULT_CONF = "aliked+lightglue"
 REQUIRED = ("matches0", "matching_scores0")  # datasets of a complete item
 MATCHERS = ("lightglue", "mnn")
+
+
+def check_conf(conf: str | dict, flag: str | None = None) -> None:
+    """Refuse a matcher conf that is neither ours nor hloc's (where hloc is importable); the
+    UnknownNameError names `flag` (if given) and the known confs. Builds no model."""
+    check_known_conf(conf, confs, "match_features", "matcher", flag,
+                     lambda c: c.get("model", {}).get("name") in MATCHERS)
 
 
 class FeatureCache:
@@ -119,14 +128,15 @@ def pending_pairs(pairs: Sequence[tuple[str, str]], done: set[str]) -> list[tupl
 
 
 def check_names(pairs: Sequence[tuple[str, str]], features: Path, features_ref: Path) -> None:
-    """KeyError naming the images of the pairs that are absent from the feature files."""
+    """UnknownNameError (a KeyError) naming the images of the pairs that are absent from the
+    feature files."""
     have0 = set(list_h5_names(features))
     have1 = have0 if features_ref == features else set(list_h5_names(features_ref))
     for names, have, path in (({a for a, _ in pairs}, have0, features),
                               ({b for _, b in pairs}, have1, features_ref)):
         missing = sorted(names - have)
         if missing:
-            raise KeyError(
+            raise UnknownNameError(
                 f"{len(missing)} image(s) of the pairs are not in the features file {path}, "
                 f"e.g. {missing[:3]}"
             )
@@ -242,36 +252,36 @@ def main(
 
     Same signature as hloc's match_features.main: `features` is a path (then `matches` is
     required) or a features name in `export_dir`; the first image of a pair is read from
-    `features`, the second from `features_ref` (default: `features`).
+    `features`, the second from `features_ref` (default: `features`). Conf, paths, pairs and
+    their image names are checked before the matcher is built.
     """
+    check_conf(conf)
     if isinstance(conf, str) and conf in confs:
         conf = confs[conf]
     if isinstance(conf, str) or conf.get("model", {}).get("name") not in MATCHERS:
         hloc = hloc_module("match_features")
-        if hloc is None:
-            raise ValueError(
-                f"Matcher conf {conf!r} is not implemented here (ours: {sorted(confs)}) and hloc "
-                "is not importable to run it."
-            )
         hconf = hloc.confs[conf] if isinstance(conf, str) else conf
         return Path(hloc.main(hconf, Path(pairs), features, export_dir, matches, features_ref,
                               overwrite))
     pairs = Path(pairs)
     if not (isinstance(features, Path) or Path(features).exists()):
         if export_dir is None:
-            raise FileNotFoundError(f"Features file {features} does not exist.")
+            raise MissingInputError(f"Features file {features} does not exist.")
         name = str(features)
         features = Path(export_dir) / f"{name}.h5"
         if matches is None:
             matches = Path(export_dir) / f"{name}_{conf['output']}_{pairs.stem}.h5"
     if matches is None:
-        raise ValueError("With a features path, the matches path must be given.")
+        raise UserError("With a features path, the matches path must be given.")
     features, matches = Path(features), Path(matches)
     features_ref = features if features_ref is None else Path(features_ref)
     for p in {features, features_ref}:
         if not p.exists():
-            raise FileNotFoundError(f"Features file {p} does not exist.")
+            raise MissingInputError(f"Features file {p} does not exist.")
+    check_h5_output("matches", matches, [pairs, features, features_ref])
     all_pairs = read_pairs(pairs)
+    if not all_pairs:
+        raise UserError(f"The pairs file {pairs} holds no pair: nothing to match.")
     check_names(all_pairs, features, features_ref)
     with H5Appender(matches, REQUIRED, overwrite=overwrite) as output:
         todo = pending_pairs(all_pairs, output.done)
@@ -295,7 +305,8 @@ def read_matches_flat(matches: Path, pairs: Sequence[tuple[str, str]], min_score
     """All matches of `pairs` concatenated: pair index (T,), idx0 (T,), idx1 (T,), scores (T,).
 
     Orientation follows each pair as given (reversed keys are flipped, as hloc's get_matches).
-    Reads every pair from one open file; KeyError naming a pair that is missing.
+    Reads every pair from one open file; UnknownNameError (a KeyError) naming a pair that is
+    missing.
     """
     owner, idx0, idx1, scores = [], [], [], []
     with opened_h5(matches) as fd:
@@ -313,7 +324,9 @@ def read_matches_flat(matches: Path, pairs: Sequence[tuple[str, str]], min_score
     return tuple(np.concatenate(x) for x in (owner, idx0, idx1, scores))
 
 
-if __name__ == "__main__":
+@command
+def cli(argv: Sequence[str] | None = None) -> Path:
+    """Entry point of `python -m gcsa_hloc.matching`; bad input exits with one error line."""
     parser = argparse.ArgumentParser(description="Match local features of an hloc pairs file.")
     parser.add_argument("--pairs", type=Path, required=True)
     parser.add_argument("--features", required=True,
@@ -324,7 +337,23 @@ if __name__ == "__main__":
     parser.add_argument("--conf", default=DEFAULT_CONF,
                         help=f"one of {sorted(confs)} (or an hloc conf name if hloc is installed)")
     parser.add_argument("--overwrite", action="store_true")
-    args = parser.parse_args()
-    feats = Path(args.features) if Path(args.features).exists() else args.features
-    main(args.conf, args.pairs, feats, args.export_dir, args.matches, args.features_ref,
-         args.overwrite)
+    args = parser.parse_args(argv)
+    check_conf(args.conf, "--conf")
+    existing_file("--pairs", args.pairs)
+    feats: Path | str = Path(args.features)
+    if not feats.exists() and args.export_dir is not None:
+        feats = args.features  # a features name in export_dir
+        existing_file("--features", args.export_dir / f"{feats}.h5")
+    else:
+        existing_file("--features", feats)
+        if args.matches is None:
+            parser.error("--features is a path: give --matches")
+    existing_file("--features_ref", args.features_ref)
+    output_dir("--export_dir", args.export_dir)
+    check_h5_output("--matches", args.matches, [args.pairs, args.features, args.features_ref])
+    return main(args.conf, args.pairs, feats, args.export_dir, args.matches, args.features_ref,
+                args.overwrite)
+
+
+if __name__ == "__main__":
+    cli()

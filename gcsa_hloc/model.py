@@ -24,7 +24,9 @@ checkpoints load here: a dict with the constructor arguments, "affinity" (names 
 """
 from __future__ import annotations
 
+import io
 import pickle
+import zipfile
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -32,6 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from .errors import FormatError, UserError, existing_file
 from .io import atomic_path
 
 CONSTRUCTOR_ARGS = (
@@ -74,7 +77,7 @@ class GCSA(nn.Module):
     ):
         super().__init__()
         if L > K or K < 1 or L < 0:
-            raise ValueError(f"GCSA needs 0 <= L <= K and K >= 1, got K={K}, L={L}.")
+            raise UserError(f"GCSA needs 0 <= L <= K and K >= 1, got K={K}, L={L}.")
         self.conf = dict(
             input_dim=input_dim, proj_dim=proj_dim, output_dim=output_dim, K=K, L=L,
             num_layers=num_layers, num_heads=num_heads, aff_dim=aff_dim,
@@ -105,7 +108,7 @@ class GCSA(nn.Module):
     def project(self, desc: Tensor) -> Tensor:
         """Input dropout, W and L2 normalisation of descriptors (..., D) -> (..., D0)."""
         if desc.shape[-1] != self.input_dim:
-            raise ValueError(
+            raise UserError(
                 f"The model was built for {self.input_dim}-D descriptors, got {desc.shape[-1]}-D: "
                 "use a checkpoint trained on the same global descriptor conf."
             )
@@ -134,7 +137,7 @@ class GCSA(nn.Module):
                 )
         a = torch.cat(parts, dim=-1)
         if a.shape[-1] != L + 1 + self.aff_dim:
-            raise ValueError(
+            raise UserError(
                 f"The affinities give {a.shape[-1] - L - 1} side features per node, the model "
                 f"expects aff_dim={self.aff_dim}: pass the affinities it was trained with."
             )
@@ -184,30 +187,56 @@ def save_checkpoint(path: Path | str, model: GCSA, affinity: Sequence[str], **ex
         raise ValueError(f"Extra checkpoint entries {sorted(clash)} clash with the layout.")
     ckpt.update(extra)
     path = Path(path)
+    buffer = io.BytesIO()  # torch cannot report a failed write cleanly: write the bytes here
+    torch.save(ckpt, buffer)
     with atomic_path(path) as tmp:
-        torch.save(ckpt, tmp)
+        tmp.write_bytes(buffer.getbuffer())
     return path
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+PICKLE_PROTOCOL_MARK = 0x80  # first byte of a pickle of protocol >= 2 (torch's legacy format)
 
 
 def read_checkpoint(
     path: Path | str, map_location: Any = "cpu", trusted: bool = False
 ) -> dict[str, Any]:
-    """The raw checkpoint dict, loaded with `weights_only=True` unless `trusted`."""
+    """The raw checkpoint dict, loaded with `weights_only=True` unless `trusted`.
+
+    MissingInputError / UserError for a missing path or a folder, FormatError for a file that
+    is not a torch checkpoint (empty, truncated, another format) or not in the GCSA layout.
+    """
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"Checkpoint {path} does not exist.")
+    existing_file("checkpoint", path)
+    with open(path, "rb") as fd:
+        first = fd.read(1)
+    if not zipfile.is_zipfile(path) and first != bytes([PICKLE_PROTOCOL_MARK]):
+        raise FormatError(
+            f"Checkpoint {path} is not a torch checkpoint (empty, truncated or another format)."
+        )
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=not trusted)
     except pickle.UnpicklingError as err:
-        raise ValueError(
+        if not zipfile.is_zipfile(path):  # a legacy pickle that torch cannot read either
+            raise FormatError(f"Checkpoint {path} is not a torch checkpoint (truncated or "
+                              f"another format): {_first_line(err)}") from err
+        raise FormatError(
             f"Checkpoint {path} holds objects beyond tensors and plain types; if you trust the "
-            f"file, load it with trusted=True. ({str(err).splitlines()[0]})"
+            f"file, load it with trusted=True. ({_first_line(err)})"
         ) from err
+    except (RuntimeError, EOFError, OSError, ValueError, IndexError) as err:
+        # torch's reader fails in many ways on a damaged archive or pickle
+        raise FormatError(f"Checkpoint {path} is not a readable torch checkpoint (truncated or "
+                          f"damaged): {_first_line(err)}") from err
     if not isinstance(ckpt, dict):
-        raise ValueError(f"Checkpoint {path} is not a dict but {type(ckpt).__name__}.")
+        raise FormatError(f"Checkpoint {path} is not a dict but {type(ckpt).__name__}.")
     missing = [k for k in (*CONSTRUCTOR_ARGS, "model") if k not in ckpt]
     if missing:
-        raise ValueError(f"Checkpoint {path} lacks the entries {missing} of the GCSA layout.")
+        raise FormatError(f"Checkpoint {path} lacks the entries {missing} of the GCSA layout.")
     return ckpt
 
 
@@ -216,11 +245,13 @@ def load_checkpoint(
 ) -> tuple[GCSA, dict[str, Any]]:
     """Build the GCSA of a checkpoint and load its weights; returns (model in eval mode, dict)."""
     ckpt = read_checkpoint(path, map_location, trusted)
-    model = GCSA(**{k: ckpt[k] for k in CONSTRUCTOR_ARGS})
     try:
+        model = GCSA(**{k: ckpt[k] for k in CONSTRUCTOR_ARGS})
         model.load_state_dict(ckpt["model"])
-    except RuntimeError as err:
-        raise ValueError(f"Checkpoint {path} does not fit its own constructor args: {err}") from err
+    except (RuntimeError, ValueError, TypeError) as err:
+        raise FormatError(
+            f"Checkpoint {path} does not fit its own constructor args: {_first_line(err)}"
+        ) from err
     ckpt.setdefault("affinity", [])
     if isinstance(map_location, (str, torch.device)):
         model = model.to(map_location)

@@ -15,15 +15,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 from typing import Iterable, Sequence
 
-import pycolmap
 import torch
 from tqdm import tqdm
 
 from . import logger
-from .io import FormatError, atomic_path, list_h5_names, read_global_descriptors, write_pairs
+from .errors import (
+    UnknownNameError, UserError, command, existing_dir, existing_file, output_file, positive,
+)
+from .io import atomic_paths, list_h5_names, read_global_descriptors, read_model, write_pairs
 from .rerank import RERANKERS, Reranker, get_reranker
 from .retrieval import (
     check_descriptors, combine_masks, drop_pairs, frustum_mask, parse_names, pose_frustums,
@@ -47,24 +50,73 @@ def _as_paths(paths: Path | str | Sequence[Path | str]) -> list[Path]:
     return [Path(paths)] if isinstance(paths, (str, Path)) else [Path(p) for p in paths]
 
 
+def _check_conf(conf: dict | None) -> dict:
+    """DEFAULT_CONF updated with `conf`; UnknownNameError / UserError naming a bad entry."""
+    unknown = sorted(set(conf or {}) - set(DEFAULT_CONF))
+    if unknown:
+        raise UnknownNameError(f"Unknown option(s) {unknown} of pairs_from_gcsa; options: "
+                               f"{sorted(DEFAULT_CONF)}.")
+    conf = {**DEFAULT_CONF, **(conf or {})}
+    for key in ("batch_size", "chunk_size", "db_chunk_size"):
+        if not isinstance(conf[key], int) or isinstance(conf[key], bool):
+            raise UserError(f"--{key} must be an integer, not {conf[key]!r}.")
+        positive(f"--{key}", conf[key])
+    depth = conf["frustum_max_depth"]
+    if not (isinstance(depth, (int, float)) and math.isfinite(depth) and depth > 0):
+        raise UserError(f"--frustum_max_depth must be a finite number > 0, not {depth!r}.")
+    return conf
+
+
+def _check_paths(descriptors: Path, db_descriptors: list[Path] | None, side_info: Path | None,
+                 checkpoint: Path | None, db_model: Path | None, image_lists: Sequence,
+                 output: Path, scores: Path | None) -> None:
+    """Inputs exist and are files (a folder for --db_model); outputs are writable files that
+    replace no input (nor each other)."""
+    existing_file("--descriptors", descriptors)
+    for path in db_descriptors or []:
+        existing_file("--db_descriptors", path)
+    existing_file("--side_info", side_info)
+    existing_file("--checkpoint", checkpoint)
+    existing_dir("--db_model", db_model)
+    files = [descriptors, *(db_descriptors or []), side_info, checkpoint,
+             *(p for p in image_lists if isinstance(p, (str, Path)))]
+    output_file("--output", output, inputs=files)
+    if scores is not None:
+        output_file("--scores", scores, inputs=files)
+        if Path(scores).resolve() == Path(output).resolve():
+            raise UserError(f"--scores: {scores} is also --output; give the scores another path.")
+
+
 def _listed(path: Path, listed: dict[Path, list[str]]) -> list[str]:
     """`list_h5_names` of a descriptor file, listed once per call and kept in `listed`."""
     if path not in listed:
-        if not path.exists():
-            raise FileNotFoundError(f"Global descriptor file {path} does not exist.")
         listed[path] = list_h5_names(path)
     return listed[path]
+
+
+def _check_names(names: Sequence[str], paths: list[Path], listed: dict[Path, list[str]],
+                 flag: str) -> None:
+    """UnknownNameError naming `flag` and the files if some of `names` are in none of them."""
+    available = {n for p in paths for n in listed[p]}
+    missing = [n for n in names if n not in available]
+    if missing:
+        raise UnknownNameError(
+            f"{flag}: {len(missing)} image(s) are not in the global descriptors "
+            f"{', '.join(map(str, paths))}, e.g. {missing[:3]}"
+        )
 
 
 def _db_names(db_model, db_prefix, db_list, db_paths: list[Path], listed: dict[Path, list[str]]
               ) -> list[str]:
     """Database names: all images of a COLMAP model, else hloc's parse_names over the files."""
-    if db_model is not None:
-        if not Path(db_model).exists():
-            raise FileNotFoundError(f"COLMAP model {db_model} does not exist.")
-        return [image.name for image in pycolmap.Reconstruction(str(db_model)).images.values()]
     available = [n for p in db_paths for n in _listed(p, listed)]
-    return parse_names(db_prefix, db_list, list(dict.fromkeys(available)))
+    if db_model is not None:
+        names = [image.name for image in read_model(db_model, "--db_model").images.values()]
+        _check_names(names, db_paths, listed, "--db_model")
+        return names
+    names = parse_names(db_prefix, db_list, list(dict.fromkeys(available)), "db")
+    _check_names(names, db_paths, listed, "--db_list")
+    return names
 
 
 def _load_side(
@@ -72,28 +124,32 @@ def _load_side(
     db_names: list[str],
 ) -> tuple[SideInfo | None, torch.Tensor, torch.Tensor]:
     """Side info of the images the re-ranker (and the frustum filter) reads; rows of queries
-    and database images in it (0 where not read)."""
-    zeros_q, zeros_db = torch.zeros(len(query_names), dtype=torch.long), torch.zeros(len(db_names), dtype=torch.long)
+    and database images in it (0 where not read). Side information missing for every
+    database image (e.g. a scene without radio) is warned about once: its affinities are
+    then empty (all zero) and the re-ranker works on the others."""
+    zeros_q = torch.zeros(len(query_names), dtype=torch.long)
+    zeros_db = torch.zeros(len(db_names), dtype=torch.long)
     if not reranker.needs and not frustum:
         return None, zeros_q, zeros_db
     what = f"re-ranker {reranker.name}" if reranker.needs else "the frustum filter"
     if side_info is None:
-        raise ValueError(f"{what} needs side information: pass --side_info (gcsa_hloc.side_info).")
+        raise UserError(f"{what} needs side information: pass --side_info (gcsa_hloc.side_info).")
     with_queries = frustum or reranker.needs_query_side
     names = sorted(set(db_names) | (set(query_names) if with_queries else set()))
     side = load_side_info(side_info, names)
     db_rows = side.rows(db_names)
     q_rows = side.rows(query_names) if with_queries else zeros_q
     present = {"pose": side.has_pose, "radio": side.has_radio, "heading": side.has_heading}
-    for need in reranker.needs:
-        if not bool(present[need][db_rows].any()):
-            raise ValueError(
-                f"The side information {side_info} has no {need} for any database image, "
-                f"which re-ranker {reranker.name} needs (affinities "
-                f"{getattr(reranker, 'affinity', [])}): write it with the matching sources."
-            )
+    absent = [need for need in reranker.needs if not bool(present[need][db_rows].any())]
+    if absent:
+        rest = [need for need in reranker.needs if need not in absent]
+        logger.warning(
+            "The side information %s has no %s for any database image: re-ranker %s runs "
+            "without it (all-zero affinities)%s.", side_info, " or ".join(absent), reranker.name,
+            f", from the {' and '.join(rest)} only" if rest else "",
+        )
     if frustum and not bool(side.has_pose[db_rows].any()):
-        raise ValueError(f"The frustum filter needs database poses; {side_info} has none.")
+        raise UserError(f"The frustum filter needs database poses; {side_info} has none.")
     return side, q_rows, db_rows
 
 
@@ -116,34 +172,41 @@ def main(
     scores: Path | None = None,
 ) -> Path:
     """Write the pairs file `output`: per query (sorted), its top `num_matched` database images
-    after re-ranking the top `num_candidates` retrieved ones; optionally their `scores`."""
-    conf = {**DEFAULT_CONF, **(conf or {})}
-    if num_matched < 1:
-        raise ValueError(f"num_matched must be positive, got {num_matched}.")
+    after re-ranking the top `num_candidates` retrieved ones; optionally their `scores`.
+
+    Counts, options and paths are checked before anything is read, image names before any
+    descriptor is; `output` and `scores` appear together or not at all."""
+    conf = _check_conf(conf)
+    positive("--num_matched", num_matched)
+    positive("--num_candidates", num_candidates)
     descriptors = Path(descriptors)
-    db_paths = _as_paths(db_descriptors if db_descriptors is not None else descriptors)
-    if not descriptors.exists():
-        raise FileNotFoundError(f"Global descriptor file {descriptors} does not exist.")
+    db_given = None if db_descriptors is None else _as_paths(db_descriptors)
+    db_paths = db_given or [descriptors]
+    _check_paths(descriptors, db_given, side_info, checkpoint, db_model, [query_list, db_list],
+                 Path(output), None if scores is None else Path(scores))
     model = get_reranker(reranker, conf["reranker"], checkpoint)
 
     listed: dict[Path, list[str]] = {}  # each file's names, listed once
     db_names = sorted(set(_db_names(db_model, db_prefix, db_list, db_paths, listed)))
-    query_names = sorted(set(parse_names(query_prefix, query_list, _listed(descriptors, listed))))
+    query_names = sorted(set(parse_names(query_prefix, query_list, _listed(descriptors, listed),
+                                         "query")))
+    _check_names(query_names, [descriptors], listed, "--query_list")
     if not db_names:
-        raise ValueError(f"The database is empty: no image selected from {[str(p) for p in db_paths]}.")
+        raise UserError(
+            f"The database is empty: no image selected from {[str(p) for p in db_paths]}.")
+    if num_matched > len(db_names):
+        logger.warning("num_matched=%d exceeds the database size %d: capped.", num_matched, len(db_names))
+        num_matched = len(db_names)
+    num = num_matched if reranker == "none" else min(max(num_candidates, num_matched), len(db_names))
     _, db_desc = read_global_descriptors(db_paths, db_names, listed=listed)
     _, q_desc = read_global_descriptors(descriptors, query_names, listed=listed)
     check_descriptors(db_names, db_desc, "database")
     check_descriptors(query_names, q_desc, "query")
     if len(query_names) and q_desc.shape[1] != db_desc.shape[1]:
-        raise ValueError(
+        raise UserError(
             f"Query descriptors in {descriptors} are {q_desc.shape[1]}-D, database descriptors "
             f"in {[str(p) for p in db_paths]} are {db_desc.shape[1]}-D."
         )
-    if num_matched > len(db_names):
-        logger.warning("num_matched=%d exceeds the database size %d: capped.", num_matched, len(db_names))
-        num_matched = len(db_names)
-    num = num_matched if reranker == "none" else min(max(num_candidates, num_matched), len(db_names))
     model.check(db_desc.shape[1], num)
     side, q_rows, db_rows = _load_side(
         side_info, model, conf["frustum_filter"], query_names, db_names
@@ -185,12 +248,23 @@ def main(
             pair_scores += [sc for _, sc in kept]
     if not query_names:
         logger.warning("No query image selected: writing an empty pairs file.")
-    write_pairs(output, pairs)
-    if scores is not None:
-        with atomic_path(scores) as tmp:
-            tmp.write_text("".join(f"{q} {r} {s:.6f}\n" for (q, r), s in zip(pairs, pair_scores)))
+    with atomic_paths(output, *([scores] if scores is not None else [])) as tmps:
+        write_pairs(tmps[0], pairs)
+        if scores is not None:
+            tmps[1].write_text("".join(f"{q} {r} {s:.6f}\n" for (q, r), s in zip(pairs, pair_scores)))
     logger.info("Wrote %d pairs to %s.", len(pairs), output)
     return Path(output)
+
+
+def _json_object(text: str) -> dict:
+    """argparse type of --reranker_conf: a JSON object."""
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise argparse.ArgumentTypeError(f"not valid JSON ({err}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object such as '{{\"k\": 3}}', got {text!r}")
+    return value
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -215,11 +289,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--frustum_after_topk", action="store_true",
                         help="filter the top num_matched (GCSA paper) instead of filtering first (LaMAR)")
     parser.add_argument("--exclude_same_subsession", action="store_true")
-    parser.add_argument("--reranker_conf", type=json.loads, default={},
+    parser.add_argument("--reranker_conf", type=_json_object, default={},
                         help='re-ranker options as JSON, e.g. \'{"k": 3}\'')
     return parser.parse_args(argv)
 
 
+@command
 def cli(argv: Sequence[str] | None = None) -> None:
     """Command line entry point; bad input exits non-zero with one message, no output file."""
     args = parse_args(argv)
@@ -228,15 +303,12 @@ def cli(argv: Sequence[str] | None = None) -> None:
         frustum_max_depth=args.frustum_max_depth, frustum_before_topk=not args.frustum_after_topk,
         exclude_same_subsession=args.exclude_same_subsession, reranker=args.reranker_conf,
     )
-    try:
-        main(
-            args.descriptors, args.output, args.num_matched, args.query_prefix, args.query_list,
-            args.db_prefix, args.db_list, args.db_model, args.db_descriptors,
-            reranker=args.reranker, num_candidates=args.num_candidates,
-            checkpoint=args.checkpoint, side_info=args.side_info, conf=conf, scores=args.scores,
-        )
-    except (ValueError, KeyError, FileNotFoundError, FormatError) as err:
-        raise SystemExit(f"error: {err.args[0] if err.args else err}") from err
+    main(
+        args.descriptors, args.output, args.num_matched, args.query_prefix, args.query_list,
+        args.db_prefix, args.db_list, args.db_model, args.db_descriptors,
+        reranker=args.reranker, num_candidates=args.num_candidates,
+        checkpoint=args.checkpoint, side_info=args.side_info, conf=conf, scores=args.scores,
+    )
 
 
 if __name__ == "__main__":

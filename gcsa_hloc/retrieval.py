@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from .errors import FormatError, MissingInputError, UnknownNameError, UserError
 from .geometry import frustum_vertices, frustums_intersect
 from .io import read_image_list
 
@@ -212,14 +213,20 @@ def parse_names(
     prefix: str | Sequence[str] | None,
     names: Path | Iterable[str] | None,
     names_all: Sequence[str],
+    what: str = "",
 ) -> list[str]:
     """hloc's `parse_names`: a prefix (str or sequence of str) beats a list; a list is a Path
-    (or str) to an image list file, a glob allowed in its name, or an iterable of names."""
+    (or str) to an image list file, a glob allowed in its name, or an iterable of names.
+
+    With `what` (e.g. "query"), errors name the flags `--<what>_prefix` / `--<what>_list`."""
+    prefix_flag, list_flag = (f"--{what}_prefix: ", f"--{what}_list: ") if what else ("", "")
     if prefix is not None:
         prefix = prefix if isinstance(prefix, str) else tuple(prefix)
         selected = [n for n in names_all if n.startswith(prefix)]
         if not selected:
-            raise ValueError(f"Could not find any image with the prefix `{prefix}`.")
+            shown = prefix if isinstance(prefix, str) else " ".join(prefix)
+            raise UnknownNameError(
+                f"{prefix_flag}Could not find any image with the prefix `{shown}`.")
         return selected
     if names is None:
         return list(names_all)
@@ -227,19 +234,22 @@ def parse_names(
         path = Path(names)
         files = sorted(path.parent.glob(path.name))
         if not files:
-            raise FileNotFoundError(f"Image list {path} does not exist.")
+            raise MissingInputError(f"{list_flag}Image list {path} does not exist.")
+        for f in files:
+            if not f.is_file():
+                raise UserError(f"{list_flag}Image list {f} is not a file.")
         return [n for f in files for n in read_image_list(f)]
     if isinstance(names, collections.abc.Iterable):
         return list(names)
-    raise ValueError(f"Unknown type of image list: {type(names).__name__}.")
+    raise UserError(f"Unknown type of image list: {type(names).__name__}.")
 
 
 def check_descriptors(names: Sequence[str], desc: np.ndarray, what: str) -> None:
-    """ValueError naming the first image whose descriptor holds NaN or Inf."""
+    """FormatError naming the first image whose descriptor holds NaN or Inf."""
     bad = ~np.isfinite(desc).all(1) if desc.size else np.zeros(len(names), bool)
     if bad.any():
         i = int(np.argmax(bad))
-        raise ValueError(
+        raise FormatError(
             f"The {what} descriptor of image {names[i]} is not finite (NaN or Inf); "
             f"{int(bad.sum())} image(s) affected."
         )

@@ -20,6 +20,7 @@ capture; `--db_model MODEL` adds (or alone writes) database poses from a COLMAP 
 from __future__ import annotations
 
 import argparse
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -32,8 +33,11 @@ from torch import Tensor
 
 from . import logger
 from .capture import Capture, ImageRecord, RadioMeasurements
+from .errors import (
+    FormatError, UnknownNameError, UserError, command, existing_dir, output_file,
+)
 from .geometry import camera_heading, invert_pose
-from .io import atomic_path
+from .io import opened_h5, read_model, write_h5
 
 DELTA_MAX = 500.0  # metres; radio sources not observed
 QUERY_POSES = ("none", "prior", "gt")
@@ -55,11 +59,12 @@ class SideInfo:
     vocabulary: list[str]
 
     def rows(self, names: Sequence[str]) -> Tensor:
-        """Row indices of `names`; KeyError naming the missing ones."""
+        """Row indices of `names`; UnknownNameError (a KeyError) naming the missing ones."""
         lookup = {n: i for i, n in enumerate(self.names)}
         missing = [n for n in names if n not in lookup]
         if missing:
-            raise KeyError(f"{len(missing)} image(s) lack side information, e.g. {missing[:3]}")
+            raise UnknownNameError(
+                f"{len(missing)} image(s) lack side information, e.g. {missing[:3]}")
         return torch.tensor([lookup[n] for n in names], dtype=torch.long)
 
 
@@ -93,7 +98,7 @@ def _closest(
     rel = times - t_min[rank]
     span = int(rel.max()) + 2 * window_us + 3
     if span * len(uniq) >= 2**62:
-        raise ValueError(f"Radio timestamps span {rel.max()} us within one source: not microseconds?")
+        raise UserError(f"Radio timestamps span {rel.max()} us within one source: not microseconds?")
     code = rank * span + rel + window_us + 1
     q_rel = np.clip(query_times - t_min[q_rank], -window_us - 1, span - window_us - 2)
     q_code = q_rank * span + q_rel + window_us + 1
@@ -177,17 +182,21 @@ def radio_descriptors(
 
 
 def _write_groups(path: Path, entries: dict[str, dict], vocabulary: list[str], window_s: float) -> None:
-    with atomic_path(path) as tmp, h5py.File(str(tmp), "w", libver="latest") as fd:
-        fd.attrs["radio_vocabulary"] = np.asarray(vocabulary, dtype=h5py.string_dtype())
-        fd.attrs["delta_max"] = DELTA_MAX
-        fd.attrs["window_s"] = window_s
-        for name in sorted(entries):
-            grp = fd.create_group(name)
-            for key, value in entries[name].items():
-                if isinstance(value, np.ndarray):
-                    grp.create_dataset(key, data=value)
-                elif value is not None:
-                    grp.attrs[key] = value
+    write_h5(path, lambda fd: _fill_groups(fd, entries, vocabulary, window_s))
+
+
+def _fill_groups(fd: h5py.File, entries: dict[str, dict], vocabulary: list[str],
+                 window_s: float) -> None:
+    fd.attrs["radio_vocabulary"] = np.asarray(vocabulary, dtype=h5py.string_dtype())
+    fd.attrs["delta_max"] = DELTA_MAX
+    fd.attrs["window_s"] = window_s
+    for name in sorted(entries):
+        grp = fd.create_group(name)
+        for key, value in entries[name].items():
+            if isinstance(value, np.ndarray):
+                grp.create_dataset(key, data=value)
+            elif value is not None:
+                grp.attrs[key] = value
 
 
 def _camera_entry(camera: pycolmap.Camera) -> dict:
@@ -223,16 +232,27 @@ def main(
     "gt" (oracle, validation ground truth). `db_model` adds or replaces database poses.
     """
     if scene_dir is None and db_model is None:
-        raise ValueError("Give a LaMAR scene (--scene_dir) and/or a COLMAP model (--db_model).")
+        raise UserError("Give a LaMAR scene (--scene_dir) and/or a COLMAP model (--db_model).")
     if query_poses not in QUERY_POSES:
-        raise ValueError(f"query_poses must be one of {QUERY_POSES}, got {query_poses!r}.")
+        raise UnknownNameError(f"--query_poses must be one of {QUERY_POSES}, got {query_poses!r}.")
+    existing_dir("--scene_dir", scene_dir)
+    existing_dir("--db_model", db_model)
+    if not (math.isfinite(window_s) and window_s >= 0):
+        raise UserError(f"--window_s must be a finite number >= 0, not {window_s}.")
+    output_file("--output", output)
     entries: dict[str, dict] = {}
     vocabulary: list[str] = []
+    loaded = []
     if scene_dir is not None:
         capture = Capture(Path(scene_dir))
         session_ids = list(sessions) if sessions else capture.session_ids
-        loaded = [capture.session(sid) for sid in session_ids]
+        loaded = [capture.session(sid) for sid in session_ids]  # unknown names before any work
+    rec = read_model(db_model, "--db_model") if db_model is not None else None
+    if loaded:
         vocabulary = radio_vocabulary([s.radios() for s in loaded])
+        if not vocabulary:
+            logger.warning("The sessions %s have no WiFi or Bluetooth measurement: the side "
+                           "information holds no radio descriptors.", session_ids)
         for session in loaded:
             is_query = session.is_query
             records = session.query_images() if is_query else session.images()
@@ -250,10 +270,7 @@ def main(
                 "Side info of session %s: %d images (%s), %d with radio.", session.id,
                 len(records), "queries" if is_query else "database", int((radio < DELTA_MAX).any(1).sum()),
             )
-    if db_model is not None:
-        if not Path(db_model).exists():
-            raise FileNotFoundError(f"COLMAP model {db_model} does not exist.")
-        rec = pycolmap.Reconstruction(str(db_model))
+    if rec is not None:
         for image in rec.images.values():
             if not image.has_pose:
                 continue
@@ -268,19 +285,33 @@ def main(
     return Path(output)
 
 
+def _dataset(group: h5py.Group, path: Path, name: str, key: str, shape: tuple[int, ...]
+             ) -> np.ndarray | None:
+    """Dataset `key` of the group of image `name` (None if absent); FormatError naming the
+    file and the image if it is not a dataset of `shape`."""
+    item = group.get(key)
+    if item is None:
+        return None
+    value = item[()] if isinstance(item, h5py.Dataset) else None
+    if value is None or np.shape(value) != shape:
+        raise FormatError(f"{path}: '{key}' of image {name} must be a dataset of shape {shape}, "
+                          f"got {np.shape(value) if value is not None else 'a group'}.")
+    return value
+
+
 def load_side_info(path: Path | str, names: Sequence[str]) -> SideInfo:
     """Read the side information of `names` (rows in that order) from a side-info file.
 
-    KeyError naming the file and the images it lacks; absent fields become NaN / not-known.
+    UnknownNameError naming the file and the images it lacks, FormatError naming file and
+    image for a malformed entry (wrong shape, intrinsics without image size, focal lengths or
+    image sizes that are not > 0); absent fields become NaN / not-known.
     """
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"Side information file {path} does not exist.")
     n = len(names)
-    with h5py.File(str(path), "r", libver="latest") as fd:
-        missing = [name for name in names if name not in fd or not isinstance(fd[name], h5py.Group)]
+    with opened_h5(path) as fd:
+        missing = [name for name in names if not isinstance(fd.get(name), h5py.Group)]
         if missing:
-            raise KeyError(
+            raise UnknownNameError(
                 f"The side information file {path} lacks {len(missing)} image(s) needed here, "
                 f"e.g. {missing[:3]}"
             )
@@ -293,21 +324,26 @@ def load_side_info(path: Path | str, names: Sequence[str]) -> SideInfo:
         size = np.full((n, 2), np.nan, np.float32)
         for i, name in enumerate(names):
             grp = fd[name]
-            if "cam_to_world" in grp:
-                pose[i] = grp["cam_to_world"][()]
-            if "heading" in grp:
-                heading[i] = grp["heading"][()]
-            if "radio" in grp:
-                r = grp["radio"][()]
-                if r.shape != (len(vocabulary),):
-                    raise ValueError(
-                        f"{path}: radio descriptor of {name} has shape {r.shape}, the file's "
-                        f"vocabulary has {len(vocabulary)} sources."
-                    )
+            T = _dataset(grp, path, name, "cam_to_world", (4, 4))
+            if T is not None:
+                pose[i] = T
+            h = _dataset(grp, path, name, "heading", ())
+            if h is not None:
+                heading[i] = h
+            r = _dataset(grp, path, name, "radio", (len(vocabulary),))
+            if r is not None:
                 radio[i] = r
-            if "intrinsics" in grp:
-                intrinsics[i] = grp["intrinsics"][()]
-                size[i] = grp["image_size"][()]
+            K = _dataset(grp, path, name, "intrinsics", (4,))
+            if K is not None:
+                wh = _dataset(grp, path, name, "image_size", (2,))
+                valid = wh is not None and np.isfinite(K).all() and (K[:2] > 0).all()
+                if not (valid and (wh > 0).all()):
+                    raise FormatError(
+                        f"{path}: image {name} has intrinsics {K.tolist()} and image size "
+                        f"{None if wh is None else wh.tolist()}: expected focal lengths and a "
+                        "size > 0."
+                    )
+                intrinsics[i], size[i] = K, wh
     has_pose = np.isfinite(pose).all((1, 2))
     return SideInfo(
         names=list(names),
@@ -323,7 +359,9 @@ def load_side_info(path: Path | str, names: Sequence[str]) -> SideInfo:
     )
 
 
-if __name__ == "__main__":
+@command
+def cli(argv: Sequence[str] | None = None) -> None:
+    """Command line entry point; bad input exits non-zero with one message, no output file."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scene_dir", type=Path, help="LaMAR scene root (holds sessions/)")
     parser.add_argument("--output", type=Path, required=True)
@@ -331,8 +369,9 @@ if __name__ == "__main__":
     parser.add_argument("--db_model", type=Path, help="COLMAP model with database poses")
     parser.add_argument("--window_s", type=float, default=10.0)
     parser.add_argument("--query_poses", choices=QUERY_POSES, default="none")
-    args = parser.parse_args()
-    try:
-        main(args.scene_dir, args.output, args.sessions, args.db_model, args.window_s, args.query_poses)
-    except (ValueError, KeyError, FileNotFoundError) as err:
-        raise SystemExit(f"error: {err.args[0] if err.args else err}") from err
+    args = parser.parse_args(argv)
+    main(args.scene_dir, args.output, args.sessions, args.db_model, args.window_s, args.query_poses)
+
+
+if __name__ == "__main__":
+    cli()

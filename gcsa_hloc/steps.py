@@ -96,10 +96,12 @@ def image_files(image_dir: Path) -> list[Path]:
 class Step:
     """One step's output folder, named by its conf and the identities of its inputs."""
 
-    def __init__(self, root: Path, name: str, label: str, conf: Any, inputs: dict[str, Any]):
+    def __init__(self, root: Path, name: str, label: str, conf: Any, inputs: dict[str, Any],
+                 digests: DigestCache | None = None):
         self.name, self.label, self.conf, self.inputs = name, label, conf, inputs
         self.key = stable_hash({"step": name, "conf": conf, "inputs": inputs})
         self.dir = Path(root) / name / f"{label}-{self.key}".replace("/", "-")
+        self.digests = digests if digests is not None else DigestCache(None)
 
     @property
     def identity(self) -> str:
@@ -113,15 +115,43 @@ class Step:
         return {"step": self.name, "label": self.label, "key": self.key, "conf": self.conf,
                 "inputs": self.inputs}
 
+    def outputs(self) -> list[Path]:
+        """The files a finished step vouches for: all but hidden ones, its configuration and
+        h5 files (those are appended by later runs, and their appenders check every item)."""
+        return sorted(p for p in self.dir.rglob("*") if p.is_file() and p.name != CONFIGURATION
+                      and p.suffix != ".h5" and not p.name.startswith("."))
+
+    def _recorded(self) -> dict | None:
+        """The configuration.json of a finished run of this very step, or None."""
+        try:
+            recorded = json.loads((self / CONFIGURATION).read_text())
+        except (OSError, ValueError):
+            return None
+        same = {k: v for k, v in recorded.items() if k != "outputs"} == json.loads(
+            json.dumps(self.configuration(), default=str))
+        return recorded if same and isinstance(recorded.get("outputs"), dict) else None
+
+    def _changed_outputs(self, recorded: dict) -> list[str]:
+        """Recorded outputs that were removed or edited since."""
+        changed = []
+        for name, digest in recorded["outputs"].items():
+            path = self.dir / name
+            if not path.is_file() or self.digests.digest(path) != digest:
+                changed.append(name)
+        return changed
+
     @property
     def done(self) -> bool:
-        """Whether the step finished before with this very conf and these inputs."""
-        path = self / CONFIGURATION
-        try:
-            return json.loads(path.read_text()) == json.loads(
-                json.dumps(self.configuration(), default=str))
-        except (OSError, ValueError):
+        """Whether the step finished before with this very conf and these inputs, and its
+        outputs are still what it wrote (a file edited or emptied by hand redoes the step)."""
+        recorded = self._recorded()
+        if recorded is None:
             return False
+        changed = self._changed_outputs(recorded)
+        if changed:
+            logger.warning("Outputs of %s changed since the step finished (%s): redoing it.",
+                           self.dir, ", ".join(changed[:3]))
+        return not changed
 
     def begin(self) -> Step:
         """Create the folder and remove what killed runs left in it."""
@@ -132,11 +162,16 @@ class Step:
         return self
 
     def finish(self) -> Step:
-        """Record the configuration: the step's outputs are complete."""
-        if self.done:
+        """Record the configuration and the digests of the outputs: the step is complete."""
+        recorded = self._recorded()
+        if recorded is not None and not self._changed_outputs(recorded):
             return self
+        outputs = {p.relative_to(self.dir).as_posix(): self.digests.digest(p)
+                   for p in self.outputs()}
         with atomic_path(self / CONFIGURATION) as tmp:
-            tmp.write_text(json.dumps(self.configuration(), indent=2, default=str) + "\n")
+            tmp.write_text(json.dumps({**self.configuration(), "outputs": outputs}, indent=2,
+                                      default=str) + "\n")
+        self.digests.save()
         return self
 
 
@@ -151,7 +186,7 @@ class Steps:
         """The step `name` for this conf and these input identities (its folder is created)."""
         inputs = {k: (v.identity if isinstance(v, Step) else v) for k, v in inputs.items()}
         self.digests.save()  # the digests of this step's inputs survive a kill of the step
-        return Step(self.root, name, label, conf, inputs).begin()
+        return Step(self.root, name, label, conf, inputs, self.digests).begin()
 
     def file(self, path: Path | str | None) -> str | None:
         """Identity of an outside file (its content), None for None."""

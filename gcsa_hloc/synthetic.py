@@ -13,6 +13,7 @@ in LaMAR's Capture layout (shared/spec/lamar-capture.md): `map`, `query_val_phon
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import multiprocessing
 import os
@@ -25,8 +26,10 @@ import numpy as np
 from tqdm import tqdm
 
 from gcsa_hloc import logger
+from gcsa_hloc.errors import (FormatError, UnknownNameError, UserError, command, output_dir,
+                              positive)
 from gcsa_hloc.geometry import pose_to_qvec_tvec
-from gcsa_hloc.io import atomic_path
+from gcsa_hloc.io import atomic_path, text_lines
 
 _DEFAULT = dict(
     # building
@@ -123,25 +126,64 @@ _WIFI_CHANNELS_KHZ = (2412000, 2437000, 2462000)
 _WIFI5_CHANNELS_KHZ = (5180000, 5200000, 5220000, 5240000, 5745000, 5785000)
 _SSIDS = ("synth-office", "synth-guest", "synth-lab", "eduroam")
 _SPEED = 1.0  # walking speed, m/s
+SCENE_FILE = "synthetic_scene.json"  # the generator's description beside sessions/
+
+
+# Parameters that may be 0 (every other one must be > 0); detection_floor_dbm has any sign.
+_MAY_BE_ZERO = {
+    "furniture_per_room", "posters_per_room", "rig_baseline", "rig_yaw_deg",
+    "min_view_distance", "max_pitch_deg", "max_roll_deg", "map_phone_subsessions",
+    "map_hololens_subsessions", "query_phone_subsessions", "query_hololens_subsessions",
+    "phone_queries", "hololens_queries", "radioless_query_subsessions", "wifi_aps_per_floor",
+    "bt_beacons_per_floor", "wall_attenuation_db", "floor_attenuation_db", "shadowing_db",
+    "miss_probability", "drift_m_per_s", "drift_deg_per_s", "jpeg_quality",
+}
+_ANY_SIGN = {"detection_floor_dbm"}
+
+
+def check_params(params: dict) -> None:
+    """Refuse parameters that make no scene, naming the CLI flag (`--<name>`)."""
+    for k, v in params.items():
+        if k not in _ANY_SIGN:
+            positive(f"--{k}", v, zero=k in _MAY_BE_ZERO)
+    for k, top in (("miss_probability", 1), ("jpeg_quality", 100), ("max_pitch_deg", 90),
+                   ("max_roll_deg", 90)):
+        if params[k] > top:
+            raise UserError(f"--{k} must be <= {top}, not {params[k]}.")
+    if params["map_phone_subsessions"] + params["map_hololens_subsessions"] < 1:
+        raise UserError("The map needs at least one subsession: --map_phone_subsessions + "
+                        "--map_hololens_subsessions must be >= 1.")
+    if min(params["room_width"], params["room_depth"]) < 3.0:
+        raise UserError("--room_width and --room_depth must be >= 3 m to leave room for cameras.")
+    if params["floor_height"] < params["room_height"]:
+        raise UserError(f"--floor_height ({params['floor_height']}) must be >= --room_height "
+                        f"({params['room_height']}).")
+    if not params["camera_height_min"] <= params["camera_height_max"] < params["room_height"]:
+        raise UserError("Cameras must fit the rooms: --camera_height_min <= "
+                        "--camera_height_max < --room_height.")
+    for device in ("phone", "hololens"):
+        if params[f"{device}_queries"] and not params[f"query_{device}_subsessions"]:
+            raise UserError(f"--{device}_queries {params[f'{device}_queries']} needs "
+                            f"--query_{device}_subsessions >= 1.")
 
 
 def resolve_params(preset: str = "default", **overrides) -> dict:
-    """The preset's parameters updated by `overrides`; unknown names or presets raise."""
+    """The preset's parameters updated by `overrides`, checked; unknown names or presets and
+    values that make no scene raise a UserError naming the flag."""
     if preset not in PRESETS:
-        raise ValueError(f"Unknown preset {preset!r}; choose from {sorted(PRESETS)}.")
+        raise UnknownNameError(f"--preset: unknown preset {preset!r}; choose from "
+                               f"{sorted(PRESETS)}.")
     params = dict(PRESETS[preset])
     unknown = sorted(set(overrides) - set(params))
     if unknown:
-        raise ValueError(
+        raise UnknownNameError(
             f"Unknown synthetic scene parameter(s) {unknown}; known: {sorted(params)}.")
     for k, v in overrides.items():
-        params[k] = type(params[k])(v)
-    if params["floors"] < 1 or params["rooms_per_floor"] < 1 or params["designs"] < 1:
-        raise ValueError("floors, rooms_per_floor and designs must be >= 1.")
-    if params["map_phone_subsessions"] + params["map_hololens_subsessions"] < 1:
-        raise ValueError("The map needs at least one subsession.")
-    if min(params["room_width"], params["room_depth"]) < 3.0:
-        raise ValueError("room_width and room_depth must be >= 3 m to leave room for cameras.")
+        try:
+            params[k] = type(params[k])(v)
+        except (TypeError, ValueError):
+            raise UserError(f"--{k}: expected a {type(params[k]).__name__}, got {v!r}.") from None
+    check_params(params)
     return params
 
 
@@ -675,7 +717,8 @@ def _free_position(rng: np.random.Generator, building: Building, room_id: int) -
             continue
         z = rng.uniform(p["camera_height_min"], p["camera_height_max"])
         return (room.world_from_local() @ np.array([xy[0], xy[1], z, 1.0]))[:3]
-    raise RuntimeError(f"No free camera position in room {room_id}: too much furniture.")
+    raise UserError(f"No free camera position in room {room_id}: too much furniture "
+                    "(lower --furniture_per_room or enlarge the rooms).")
 
 
 def _sample_view(rng: np.random.Generator, building: Building, room_id: int, heading: float,
@@ -694,7 +737,8 @@ def _sample_view(rng: np.random.Generator, building: Building, room_id: int, hea
         T[:3, 3] = c
         if _valid_view(building, room_id, T, device_K, w, h):
             return T
-    raise RuntimeError(f"Could not place a camera in room {room_id}; enlarge the rooms.")
+    raise UserError(f"Could not place a camera in room {room_id}: enlarge the rooms "
+                    "(--room_width, --room_depth) or lower --min_view_distance.")
 
 
 @dataclass
@@ -796,7 +840,7 @@ def _query_visits(rng: np.random.Generator, building: Building, n_queries: int, 
         mp = map_poses[room_id]
         map_heads = np.arctan2(mp[:, 1, 2], mp[:, 0, 2])
         if not len(mp):
-            raise RuntimeError(f"Room {room_id} has no map views to overlap with queries.")
+            raise UserError(f"Room {room_id} has no map views to overlap with queries.")
         poses = []
         for _ in range(100 * n):
             if len(poses) == n:
@@ -809,7 +853,8 @@ def _query_visits(rng: np.random.Generator, building: Building, n_queries: int, 
             if near.any() and not same.any():
                 poses.append(T)
         if len(poses) < n:
-            raise RuntimeError(f"Could not place queries overlapping the map in room {room_id}.")
+            raise UserError(f"Could not place queries overlapping the map in room {room_id}: raise "
+                            "--query_overlap_max_angle_deg or --query_overlap_max_distance.")
         visits.append((room_id, _walk_order(poses)))
     return visits
 
@@ -1146,7 +1191,7 @@ def _write_scene(root: Path, building: Building, preset: str, seed: int, num_wor
 
     for s in sessions:
         s.write(root)
-    (root / "synthetic_scene.json").write_text(
+    (root / SCENE_FILE).write_text(
         json.dumps(_scene_description(building, preset, seed), indent=1, sort_keys=True) + "\n")
     workers = max(1, min(num_workers, len(jobs)))
     if workers == 1:
@@ -1175,21 +1220,39 @@ def _render_in_worker(job: _RenderJob) -> None:
     _render_job(_POOL_BUILDING, job)
 
 
+def is_scene(root: Path) -> bool:
+    """Whether `root` holds a scene of this generator and nothing else (sessions/ and
+    synthetic_scene.json), so that `overwrite` may delete it."""
+    root = Path(root)
+    return ({p.name for p in root.iterdir()} == {"sessions", SCENE_FILE}
+            and (root / "sessions").is_dir() and (root / SCENE_FILE).is_file())
+
+
 def generate(root: Path, preset: str = "default", seed: int = 0, overwrite: bool = False,
              num_workers: int | None = None, **overrides) -> Path:
     """Generate a synthetic LaMAR scene under `root` (which will hold `sessions/`).
 
-    `overrides` replace preset parameters (see PRESETS). The scene is written to a temporary
-    folder and renamed onto `root` only when complete; images are rendered by `num_workers`
-    processes (default: up to 2); the bytes do not depend on it.
+    `overrides` replace preset parameters (see PRESETS); every parameter is checked before
+    anything is built. The scene is written to a temporary folder and renamed onto `root` only
+    when complete; images are rendered by `num_workers` processes (default: up to 2); the bytes
+    do not depend on it. `overwrite` replaces an existing scene of this generator, and refuses
+    any other non-empty folder.
     """
     root = Path(root)
+    positive("--seed", seed, zero=True)
+    positive("--num_workers", num_workers)
     if num_workers is None:
         num_workers = min(2, os.cpu_count() or 1)
     params = resolve_params(preset, **overrides)
+    output_dir("--output", root)
     if root.exists() and any(root.iterdir()):
         if not overwrite:
-            raise FileExistsError(f"{root} exists and is not empty; pass overwrite=True.")
+            raise FileExistsError(errno.EEXIST, "exists and is not empty; pass --overwrite to "
+                                  "replace the synthetic scene there", str(root))
+        if not is_scene(root):
+            raise UserError(f"--overwrite: {root} is not a synthetic scene (it holds more than "
+                            f"sessions/ and {SCENE_FILE}): refusing to delete it; pass another "
+                            "--output.")
     building = build(params, seed)
     with atomic_path(root) as tmp:
         try:
@@ -1205,42 +1268,52 @@ def generate(root: Path, preset: str = "default", seed: int = 0, overwrite: bool
 
 
 def load_image_rooms(root: Path) -> dict[str, tuple[int, int]]:
-    """{image name: (floor, room index on the floor)} from every session's synthetic_rooms.txt."""
+    """{image name: (floor, room index on the floor)} from every session's synthetic_rooms.txt;
+    a malformed line is a FormatError naming file:line."""
     out = {}
     for f in sorted((Path(root) / "sessions").glob("*/proc/synthetic_rooms.txt")):
-        for lineno, line in enumerate(f.read_text().splitlines(), 1):
+        for lineno, line in text_lines(f):
             if not line.strip() or line.startswith("#"):
                 continue
             parts = [s.strip() for s in line.split(",")]
-            if len(parts) != 3:
-                raise ValueError(f"{f}:{lineno}: expected 'image_name, floor, room', got {line!r}")
+            if len(parts) != 3 or not all(x.lstrip("-").isdigit() for x in parts[1:]):
+                raise FormatError(f"{f}:{lineno}: expected 'image_name, floor, room', got "
+                                  f"{line.rstrip()!r}")
             out[parts[0]] = (int(parts[1]), int(parts[2]))
     return out
 
 
 def load_scene_description(root: Path) -> dict:
     """The generator's parameters, room boxes and radio sources (synthetic_scene.json)."""
-    return json.loads((Path(root) / "synthetic_scene.json").read_text())
+    path = Path(root) / SCENE_FILE
+    text = "".join(line for _, line in text_lines(path))
+    try:
+        scene = json.loads(text)
+    except ValueError as err:
+        raise FormatError(f"{path} is not valid JSON (emptied or truncated?): {err}") from None
+    if not isinstance(scene, dict) or not {"params", "rooms"} <= set(scene):
+        raise FormatError(f"{path} is not the description of a synthetic scene (no 'params' "
+                          "and 'rooms').")
+    return scene
 
 
-def main(argv: list[str] | None = None) -> Path:
+@command
+def cli(argv: list[str] | None = None) -> Path:
     """CLI: `python -m gcsa_hloc.synthetic --output DIR --preset P --seed N [--<param> V ...]`."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--output", type=Path, required=True, help="scene root to create")
     parser.add_argument("--preset", default="default", choices=sorted(PRESETS))
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing synthetic scene (never another folder)")
     parser.add_argument("--num_workers", type=int, default=None, help="render processes")
     for k, v in _DEFAULT.items():
         parser.add_argument(f"--{k}", type=type(v), default=None, help=f"(default preset: {v})")
     args = parser.parse_args(argv)
     overrides = {k: getattr(args, k) for k in _DEFAULT if getattr(args, k) is not None}
-    try:
-        return generate(args.output, args.preset, args.seed, overwrite=args.overwrite,
-                        num_workers=args.num_workers, **overrides)
-    except (ValueError, FileExistsError, RuntimeError) as e:
-        raise SystemExit(f"error: {e}") from e
+    return generate(args.output, args.preset, args.seed, overwrite=args.overwrite,
+                    num_workers=args.num_workers, **overrides)
 
 
 if __name__ == "__main__":
-    main()
+    cli()

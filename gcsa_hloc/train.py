@@ -19,6 +19,10 @@ conf or data trains anew (`--resume` makes that an error). Every epoch reseeds t
 rank) and the sampler shuffles from (seed, epoch), so a resumed run ends in the same state as
 an uninterrupted one without storing RNG states.
 
+Every conf entry, path and file is checked before the first model is built (a user error
+names the flag, file or image). An affinity whose side information no labelled image has (the
+radio of a scene without WiFi/BT) is dropped with one warning: the model trains on the rest.
+
 Training data: the ground-truth .npz of `gcsa_hloc.ground_truth` for the map (every map image a
 query against the map minus its own subsession) and for the validation queries, the global
 descriptors and, for side-information affinities, the side-info file of `gcsa_hloc.side_info`.
@@ -46,9 +50,11 @@ from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
 from . import logger
-from .affinity import AFFINITIES, WITH_QUERY, batch_affinities, check_names
-from .evaluate import Split, Table, load_table, retrieval_metrics
-from .io import atomic_path
+from .affinity import AFFINITIES, NEEDS, WITH_QUERY, batch_affinities, check_names
+from .affinity import check_conf as check_affinity_conf
+from .errors import UnknownNameError, UserError, about, command, existing_file, output_dir, positive
+from .evaluate import Split, Table, load_labels, load_table, retrieval_metrics
+from .io import atomic_path, h5_items, opened_h5
 from .loss import CSALoss, ap_loss
 from .model import GCSA, read_checkpoint, save_checkpoint
 from .steps import DigestCache
@@ -120,10 +126,29 @@ def init_distributed(device: str | None = None) -> Dist:
     return Dist(0, 1, torch.device(device or ("cuda" if cuda else "cpu")))
 
 
-def fit_to_labels(conf: dict, labels: Path) -> dict:
+def read_labels(path: Path | str, flag: str | None = None) -> dict[str, np.ndarray]:
+    """`evaluate.load_labels`, its user errors naming `flag`."""
+    existing_file(flag or "labels", path)
+    with about(flag):
+        return load_labels(path)
+
+
+def check_device(device: str | None) -> None:
+    """Refuse a --device that torch does not know or this machine lacks."""
+    if device is None:
+        return
+    try:
+        torch.device(device)
+    except RuntimeError:
+        raise UnknownNameError(f"--device: unknown device {device!r} (cpu, cuda, cuda:0, ...).") \
+            from None
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise UserError(f"--device {device}: this machine has no CUDA device.")
+
+
+def fit_to_labels(conf: dict, labels: Path, flag: str | None = None) -> dict:
     """The training conf with K, K1 and L lowered to what the labelled candidates allow."""
-    with np.load(labels) as data:
-        available = data["topk"].shape[1]
+    available = read_labels(labels, flag)["topk"].shape[1]
     fitted = {**conf, "K1": min(conf["K1"], available), "K": min(conf["K"], available)}
     fitted["L"] = min(conf["L"], fitted["K"])
     if fitted != conf:
@@ -173,7 +198,7 @@ class Objective(nn.Module):
 def make_loader(rows: Tensor, batch_size: int, d: Dist, seed: int) -> DataLoader:
     """Shuffled batches of training query indices; rank r of W gets every W-th of each batch."""
     if batch_size % d.world:
-        raise ValueError(f"batch_size {batch_size} is not divisible by {d.world} processes.")
+        raise UserError(f"--batch_size {batch_size} is not divisible by {d.world} processes.")
     sampler = DistributedSampler(rows, num_replicas=d.world, rank=d.rank, shuffle=True, seed=seed)
     return DataLoader(rows, batch_size=batch_size // d.world, sampler=sampler)
 
@@ -209,10 +234,87 @@ def validate(
 def _check_descriptor_conf(ckpt: dict, path: Path, descriptor_conf: dict) -> None:
     found = ckpt.get("descriptor_conf")
     if ckpt["input_dim"] != descriptor_conf["dim"] or found not in (None, descriptor_conf):
-        raise ValueError(
+        raise UserError(
             f"Checkpoint {path} was trained on descriptors {found or {'dim': ckpt['input_dim']}}, "
             f"the data are {descriptor_conf}: train on the same global descriptor conf."
         )
+
+
+COUNTS = ("K1", "K", "L", "output_dim", "num_heads", "epochs", "epochs1", "batch_size",
+          "val_batch_size", "num_bins", "lr", "lr_decay")
+DROPOUTS = ("input_dropout1", "input_dropout", "attn_dropout", "radio_dropout",
+            "query_radio_dropout")
+
+
+def check_conf(conf: dict, method: str) -> None:
+    """Refuse a training conf that cannot train (a UserError naming the flag of the entry)."""
+    if method not in ("gcsa", "csa"):
+        raise UnknownNameError(f"--method: unknown method {method!r}; choose gcsa or csa.")
+    for key in COUNTS:
+        positive(f"--{key}", conf[key])
+    positive("--proj_dim", conf["proj_dim"])
+    positive("--num_layers", conf["num_layers"], zero=True)
+    positive("--weight_decay", conf["weight_decay"], zero=True)
+    positive("--weight_decay1", conf["weight_decay1"], zero=True)
+    for key in DROPOUTS:
+        if not 0 <= conf[key] < 1:
+            raise UserError(f"--{key} must be in [0, 1), not {conf[key]}.")
+    if conf["L"] > conf["K"]:
+        raise UserError(f"--L ({conf['L']}) must be <= --K ({conf['K']}).")
+    if conf["output_dim"] % conf["num_heads"]:
+        raise UserError(f"--output_dim ({conf['output_dim']}) must be divisible by --num_heads "
+                        f"({conf['num_heads']}).")
+    with about("--affinities"):
+        check_names(conf["affinities"])
+    with about("--affinity_conf"):
+        check_affinity_conf(conf["affinity_conf"])
+
+
+def labelled_images(labels: Sequence[dict[str, np.ndarray]]) -> list[str]:
+    """Every query and database image of some ground-truth label sets, sorted."""
+    return np.unique(np.concatenate([np.union1d(g["query_names"], g["db_names"])
+                                     for g in labels])).tolist()
+
+
+def check_h5_images(flag: str, paths: Sequence[Path], names: Sequence[str],
+                    dataset: str | None = None, of: str = "the labels") -> None:
+    """Refuse h5 files (hloc's layout, one group per image) that lack an image of `names`
+    (or its `dataset`), naming the flag, the files and the first missing images."""
+    items: dict[str, set[str]] = {}
+    for path in paths:
+        existing_file(flag, path)
+        with about(flag), opened_h5(path) as fd:
+            items.update(h5_items(fd))
+    missing = [n for n in names if n not in items or (dataset and dataset not in items[n])]
+    if missing:
+        raise UnknownNameError(
+            f"{flag}: {', '.join(map(str, paths))} lacks {f'the {dataset} of ' if dataset else ''}"
+            f"{len(missing)} image(s) of {of}, e.g. {missing[:3]}: do both come from the same "
+            "image list?")
+
+
+def check_output(output: Path, method: str, inputs: dict[str, Sequence[Path | None]]) -> None:
+    """Refuse an --output that is a file or whose checkpoints would replace an input."""
+    output_dir("--output", output)
+    written = [output / f"{method}.pt", *(output / s for s in ("stage1", "stage2", "csa"))]
+    for flag, paths in inputs.items():
+        for path in [p for p in paths if p is not None]:
+            p = Path(path).resolve()
+            if any(p == w.resolve() or w.resolve() in p.parents for w in written):
+                raise UserError(f"--output: training into {output} would replace the input "
+                                f"{flag} {path}; pass another --output.")
+
+
+def absent_side_information(affinities: Sequence[str], side, path: Path) -> list[str]:
+    """The affinities whose side information (pose, radio, heading) no image has, each kind
+    dropped with one warning: an affinity of constants cannot help (a scene without WiFi/BT
+    then trains on positions alone)."""
+    dropped = [a for a in affinities if not bool(getattr(side, f"has_{NEEDS[a][0]}").any())]
+    for need in sorted({NEEDS[a][0] for a in dropped}):
+        what = "radio (WiFi/BT) measurement" if need == "radio" else need
+        logger.warning("%s has no %s for any labelled image: training without the affinities %s.",
+                       path, what, [a for a in dropped if NEEDS[a][0] == need])
+    return dropped
 
 
 def data_identity(train: Path, val: Sequence[Path], global_descriptors: Sequence[Path],
@@ -220,8 +322,7 @@ def data_identity(train: Path, val: Sequence[Path], global_descriptors: Sequence
     """Content digests of the files a training reads (cached in `cache` by file stat), so a
     checkpoint knows its data and other data means another training."""
     for path in (train, *val, *global_descriptors, *([side_info] if side_info else [])):
-        if not Path(path).is_file():
-            raise FileNotFoundError(f"Training input {path} does not exist.")
+        existing_file("training input", path)
     digests = DigestCache(cache)
     identity = {"train": digests.digest(train), "val": [digests.digest(v) for v in val],
                 "global_descriptors": [digests.digest(g) for g in global_descriptors],
@@ -239,6 +340,17 @@ def _difference(found: dict, expected: dict) -> str:
 def _copy(src: Path, dst: Path) -> None:
     with atomic_path(dst) as tmp:
         shutil.copyfile(src, tmp)
+
+
+def training_rows(train: Split, K: int) -> Tensor:
+    """The training queries with a relevant image among their top K candidates."""
+    has_pos = train.labels[:, :K].any(1)
+    if not has_pos.any():
+        raise UserError(
+            f"Empty training set: no query of {train.path} has a relevant image among its top "
+            f"{K} candidates (every label is False)."
+        )
+    return torch.nonzero(has_pos)[:, 0].cpu()
 
 
 def run_stage(
@@ -259,13 +371,7 @@ def run_stage(
     data (else training anew; an error with `resume`); returns out_dir/best.pt."""
     model: GCSA = objective.model
     affinities = stage_conf["affinities"]
-    has_pos = train.labels[:, : model.K].any(1)
-    if not has_pos.any():
-        raise ValueError(
-            f"Empty training set: no query of {train.path} has a relevant image among its top "
-            f"{model.K} candidates (every label is False)."
-        )
-    rows = torch.nonzero(has_pos)[:, 0].cpu()
+    rows = training_rows(train, model.K)
     loader = make_loader(rows, conf["batch_size"], d, conf["seed"])
     net = wrap(objective, d)
     params = [p for p in objective.parameters() if p.requires_grad]
@@ -277,7 +383,7 @@ def run_stage(
     ckpt = read_checkpoint(last, d.device) if last.exists() and not overwrite else None
     if ckpt is not None and ckpt.get("signature") != signature:
         if resume:
-            raise ValueError(
+            raise UserError(
                 f"Cannot resume {name} from {last}: it was trained with another conf or on other "
                 f"data ({_difference(ckpt.get('signature') or {}, signature)}); drop --resume "
                 "to train anew, or pass another --output."
@@ -365,29 +471,54 @@ def main(
     an interrupted training of them is resumed, and anything else trains anew (with `resume`:
     an error instead)."""
     conf = copy.deepcopy(conf)
-    output = Path(output)
+    output, val, global_descriptors = Path(output), list(val), list(global_descriptors)
+    check_conf(conf, method)
     affinities = [] if method == "csa" else list(conf["affinities"])
-    affinity_dim(affinities, conf["L"])
     if affinities and side_info is None:
-        raise ValueError(f"Affinities {affinities} need --side_info (or pass --affinities without names: visual only).")
+        raise UserError(f"Affinities {affinities} need --side_info (or pass --affinities without "
+                        "names: visual only).")
+    side_info = side_info if affinities else None
+    check_output(output, method, {"--train": [train], "--val": val,
+                                  "--global_descriptors": global_descriptors,
+                                  "--side_info": [side_info],
+                                  "--stage1_checkpoint": [stage1_checkpoint]})
+    names = labelled_images([read_labels(train, "--train"),
+                             *(read_labels(v, "--val") for v in val)])
+    check_h5_images("--global_descriptors", global_descriptors, names, "global_descriptor")
+    if side_info is not None:
+        check_h5_images("--side_info", [side_info], names)
+    existing_file("--stage1_checkpoint", stage1_checkpoint)
+    with about("--stage1_checkpoint"):
+        w_ckpt = None if stage1_checkpoint is None else read_checkpoint(stage1_checkpoint)
     final = output / f"{method}.pt"
+    check_device(device)
     d = init_distributed(device)
-    table, splits = load_table(
-        [train, *val], global_descriptors, side_info if affinities else None, d.device
-    )
+    table, splits = load_table([train, *val], global_descriptors, side_info, d.device)
+    if affinities:
+        dropped = absent_side_information(affinities, table.side, side_info)
+        affinities = conf["affinities"] = [a for a in affinities if a not in dropped]
+        side_info = side_info if affinities else None
     train_split, val_split = splits[0], Split.concat(splits[1:])
     descriptor_conf = {**(descriptor_conf or {}), "dim": int(table.desc.shape[1])}
+    if w_ckpt is not None:
+        _check_descriptor_conf(w_ckpt, Path(stage1_checkpoint), descriptor_conf)
     need = max(conf["K"], conf["K1"] if method == "gcsa" else 0)
     if not (val_split.num_pos > 0).any():
-        raise ValueError(f"No query of {val_split.path} has a relevant image: nothing to validate.")
+        raise UserError(f"No query of {val_split.path} has a relevant image: nothing to validate.")
     for s in (train_split, val_split):
         if s.candidates.shape[1] < need:
-            raise ValueError(
+            raise UserError(
                 f"{s.path} has {s.candidates.shape[1]} candidates per query, the conf needs "
                 f"K = {need}: lower --K/--K1 or label more candidates."
             )
-    identity = data_identity(train, val, global_descriptors, side_info if affinities else None,
-                             output / ".digests.json")
+    stage1_runs = method == "gcsa" and stage1_checkpoint is None and conf["proj_dim"] not in (
+        None, descriptor_conf["dim"])
+    for K in {conf["K"], *([conf["K1"]] if stage1_runs else [])}:
+        training_rows(train_split, K)
+    if conf["batch_size"] % d.world:
+        raise UserError(f"--batch_size {conf['batch_size']} is not divisible by {d.world} "
+                        "processes.")
+    identity = data_identity(train, val, global_descriptors, side_info, output / ".digests.json")
     extra = dict(descriptor_conf=descriptor_conf, reranker=method,
                  affinity_conf=conf["affinity_conf"] if affinities else {}, data_identity=identity)
     if d.rank == 0:
@@ -400,7 +531,7 @@ def main(
             logger.info(f"{final} exists with the same conf and data; nothing to do.")
             return final
         if resume:
-            raise ValueError(f"Cannot resume into {output}: {final} was trained with another "
+            raise UserError(f"Cannot resume into {output}: {final} was trained with another "
                              "conf or on other data; drop --resume to train anew.")
         logger.info(f"{final} was trained with another conf or on other data: training anew.")
     D = descriptor_conf["dim"]
@@ -416,7 +547,7 @@ def main(
         objective = Objective(model, conf["num_bins"], conf["self_positive"], csa)
         best = run_stage("csa", objective, table, train_split, val_split, conf, stage2, d,
                          output / "csa", dict(extra, train_conf=conf), overwrite, resume)
-    elif method == "gcsa":
+    else:
         w_state, proj_dim = {}, D if conf["proj_dim"] is None else conf["proj_dim"]
         if stage1_checkpoint is None and proj_dim == D:
             logger.info(f"proj_dim = descriptor dim {D}: W is the identity, no stage 1.")
@@ -430,9 +561,8 @@ def main(
                 train_split, val_split, conf, stage1, d, output / "stage1",
                 dict(extra, train_conf=conf), overwrite, resume,
             )
-        if stage1_checkpoint is not None:
-            w_ckpt = read_checkpoint(stage1_checkpoint)
-            _check_descriptor_conf(w_ckpt, Path(stage1_checkpoint), descriptor_conf)
+        if stage1_checkpoint is not None:  # given (read above) or trained just now
+            w_ckpt = w_ckpt or read_checkpoint(stage1_checkpoint)
             proj_dim = w_ckpt["proj_dim"]
             w_state = {k: v for k, v in w_ckpt["model"].items() if k.startswith("input_proj.")}
         torch.manual_seed(conf["seed"])
@@ -445,8 +575,6 @@ def main(
             train_split, val_split, conf, stage2, d, output / "stage2",
             dict(extra, train_conf=conf, stage1=str(stage1_checkpoint)), overwrite, resume,
         )
-    else:
-        raise ValueError(f"Unknown method {method!r}: choose gcsa or csa.")
     if d.rank == 0:
         _copy(best, final)
         logger.info(f"Wrote {final}.")
@@ -462,6 +590,16 @@ def _parse_value(text: str, like: Any) -> Any:
             raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
         return text.lower() in ("true", "1")
     return type(like)(text)
+
+
+def _json_dict(text: str) -> dict:
+    try:
+        value = json.loads(text)
+    except ValueError:
+        value = None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON dict, got {text!r}")
+    return value
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -484,7 +622,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         help="only resume: fail if the output holds a training of other conf/data")
     parser.add_argument("--affinities", nargs="*", choices=AFFINITIES, default=None,
                         help="side affinities (none = visual only); default from --conf")
-    parser.add_argument("--affinity_conf", type=json.loads, default=None,
+    parser.add_argument("--affinity_conf", type=_json_dict, default=None,
                         help='JSON overrides of affinity.DEFAULT_CONF, e.g. \'{"radius": 50}\'')
     for key, value in CONFS["lamar"].items():
         if key not in ("affinities", "affinity_conf"):
@@ -503,19 +641,26 @@ def conf_from_args(args: argparse.Namespace) -> dict:
     return conf
 
 
+def descriptor_conf_arg(text: str | None) -> dict | None:
+    """--descriptor_conf: a JSON dict, or the name of a global descriptor conf."""
+    if text is None or not text.lstrip().startswith("{"):
+        return None if text is None else {"name": text}
+    try:
+        conf = json.loads(text)
+    except ValueError as err:
+        raise UserError(f"--descriptor_conf: {text!r} is not valid JSON ({err}).") from None
+    if not isinstance(conf, dict):
+        raise UserError(f"--descriptor_conf: {text!r} is not a JSON dict.")
+    return conf
+
+
+@command
 def cli(argv: Sequence[str] | None = None) -> Path:
     """Entry point of `python -m gcsa_hloc.train`."""
     args = parse_args(argv)
-    desc_conf = args.descriptor_conf
-    if desc_conf is not None:
-        is_json = desc_conf.lstrip().startswith("{")
-        desc_conf = json.loads(desc_conf) if is_json else {"name": desc_conf}
-    try:
-        return main(conf_from_args(args), args.train, args.val, args.global_descriptors,
-                    args.output, args.side_info, args.method, desc_conf, args.stage1_checkpoint,
-                    args.device, args.overwrite, args.resume)
-    except (ValueError, FileNotFoundError) as err:  # e.g. --resume onto other data
-        raise SystemExit(f"error: {err}") from err
+    return main(conf_from_args(args), args.train, args.val, args.global_descriptors,
+                args.output, args.side_info, args.method, descriptor_conf_arg(args.descriptor_conf),
+                args.stage1_checkpoint, args.device, args.overwrite, args.resume)
 
 
 if __name__ == "__main__":

@@ -40,6 +40,8 @@ from matplotlib.patches import Rectangle  # noqa: E402
 # importing pycolmap (capture, localize) before numpy breaks Pillow's PNG writer (a zlib clash)
 from . import logger, synthetic  # noqa: E402
 from .capture import Capture, ImageRecord  # noqa: E402
+from .errors import (  # noqa: E402
+    UnknownNameError, about, UserError, command, existing_dir, existing_file, output_file, positive)
 from .evaluate import load_labels, pose_errors, ranked_relevance  # noqa: E402
 from .features import read_image, read_keypoints  # noqa: E402
 from .io import atomic_path, pairs_to_retrieval, read_global_descriptors, read_matches, read_pairs  # noqa: E402
@@ -103,7 +105,7 @@ def floor_of_height(z: np.ndarray, z0: float, floor_height: float) -> np.ndarray
 
 def scene_floor_height(scene: Path) -> float:
     """The synthetic scene's floor-to-floor height, else `FLOOR_HEIGHT`."""
-    if (Path(scene) / "synthetic_scene.json").exists():
+    if (Path(scene) / synthetic.SCENE_FILE).exists():
         return float(synthetic.load_scene_description(scene)["params"]["floor_height"])
     return FLOOR_HEIGHT
 
@@ -437,7 +439,7 @@ def write_pictures(output_dir: Path, scene: Path, map_images: Sequence[ImageReco
             output_dir / f"matches-{name}.png", name, queries, retrieval[name], estimates[name],
             reconstruction, image_dir, features, matches, places, k))
     rooms = synthetic.load_scene_description(scene)["rooms"] if (
-        Path(scene) / "synthetic_scene.json").exists() else ()
+        Path(scene) / synthetic.SCENE_FILE).exists() else ()
     for name in results if truth else ():
         written.append(plot_floormap(output_dir / f"floormap-{name}.png", f"{name} (top-{k} pairs)",
                                      map_xyz, truth, estimates[name], places, z0,
@@ -451,9 +453,11 @@ def scene_records(scene: Path, map_session: str, query_sessions: Sequence[str] |
     """Posed map images and the query images with ground truth of a LaMAR scene."""
     capture = Capture(scene)
     sessions = query_sessions or [s for s in capture.session_ids if s.startswith("query")]
-    unknown = sorted(set(sessions) - set(capture.session_ids))
-    if unknown:
-        raise SystemExit(f"error: sessions {unknown} are not in {scene}/sessions")
+    for flag, names in (("--map_session", [map_session]), ("--queries", sessions)):
+        unknown = sorted(set(names) - set(capture.session_ids))
+        if unknown:
+            raise UnknownNameError(f"{flag}: sessions {unknown} are not in {scene}/sessions "
+                                   f"(it has {capture.session_ids}).")
     maps = [r for r in capture.session(map_session).images() if r.cam_to_world is not None]
     queries = [r for s in sessions for r in capture.session(s).query_images()
                if r.cam_to_world is not None]
@@ -463,10 +467,10 @@ def scene_records(scene: Path, map_session: str, query_sessions: Sequence[str] |
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    for command, what in (("examples", "queries a re-ranker fixes and breaks, top-5 of both"),
-                          ("matches", "a correct and a failed query with its PnP inlier matches"),
-                          ("floormap", "per floor: map cameras, true and estimated positions")):
-        p = sub.add_parser(command, help=what)
+    for name, what in (("examples", "queries a re-ranker fixes and breaks, top-5 of both"),
+                       ("matches", "a correct and a failed query with its PnP inlier matches"),
+                       ("floormap", "per floor: map cameras, true and estimated positions")):
+        p = sub.add_parser(name, help=what)
         p.add_argument("--scene", type=Path, required=True, help="LaMAR scene root (sessions/)")
         p.add_argument("--map_session", default="map")
         p.add_argument("--queries", nargs="+", help="query sessions (default: query*)")
@@ -477,10 +481,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ex.add_argument("--labels", type=Path, required=True, help="ground-truth .npz of the queries")
     ex.add_argument("--global_descriptors", type=Path, help="for the similarity captions")
     ex.add_argument("--num", type=int, default=3, help="fixed and broken queries shown")
-    for command in ("matches", "floormap"):
-        sub.choices[command].add_argument("--results", type=Path, required=True,
-                                          help="hloc localization results file")
-        sub.choices[command].add_argument("--name", default="", help="re-ranker, for the title")
+    for name in ("matches", "floormap"):
+        sub.choices[name].add_argument("--results", type=Path, required=True,
+                                       help="hloc localization results file")
+        sub.choices[name].add_argument("--name", default="", help="re-ranker, for the title")
     mt = sub.choices["matches"]
     mt.add_argument("--reference_sfm", type=Path, required=True)
     mt.add_argument("--pairs", type=Path, required=True, help="pairs the localization used")
@@ -490,23 +494,49 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def main(argv: Sequence[str] | None = None) -> Path:
+@command
+def cli(argv: Sequence[str] | None = None) -> Path:
     """CLI: one picture per call (see the module docstring); bad input ends in one line."""
-    args = parse_args(argv)
-    try:
-        return draw(args)
-    except (ValueError, KeyError, FileNotFoundError) as e:  # FormatError is a ValueError
-        raise SystemExit(f"error: {e}") from e
+    return draw(parse_args(argv))
+
+
+INPUT_FILES = ("pairs", "labels", "global_descriptors", "results", "features", "matches")
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """Refuse missing inputs, bad counts and an --output that is a folder or an input, before
+    anything is read."""
+    existing_dir("--scene", args.scene)
+    existing_dir("--reference_sfm", getattr(args, "reference_sfm", None))
+    inputs = []
+    for key in INPUT_FILES:
+        value = getattr(args, key, None)
+        for path in value if isinstance(value, list) else [value]:
+            existing_file(f"--{key}", path)
+            inputs.append(path)
+    positive("--num", getattr(args, "num", None))
+    positive("--num_loc", getattr(args, "num_loc", None))
+    output_file("--output", args.output, inputs)
+
+
+def read_estimates(args: argparse.Namespace, truth: Mapping[str, np.ndarray]
+                   ) -> dict[str, np.ndarray]:
+    """The poses of --results, refused if none is of a query with ground truth (an emptied
+    file, or another scene's)."""
+    with about("--results"):
+        estimates = read_results(args.results)
+    if not any(n in truth for n in estimates):
+        raise UserError(f"--results: {args.results} holds no pose of the {len(truth)} queries "
+                        "with ground truth: empty, or the results of another scene?")
+    return estimates
 
 
 def draw(args: argparse.Namespace) -> Path:
     """The picture of parsed CLI arguments."""
-    for p in [v for k, v in vars(args).items() if isinstance(v, Path) and k != "output"]:
-        if not p.exists():
-            raise SystemExit(f"error: {p} does not exist")
+    check_args(args)
     maps, queries = scene_records(args.scene, args.map_session, args.queries)
     if not maps:
-        raise SystemExit(f"error: the session {args.map_session} has no posed image")
+        raise UserError(f"--map_session: the session {args.map_session} has no posed image.")
     centres = {r.name: centre(r.cam_to_world) for r in [*maps, *queries]}
     map_xyz = np.array([centres[r.name] for r in maps])
     z0 = float(map_xyz[:, 2].min())
@@ -514,22 +544,29 @@ def draw(args: argparse.Namespace) -> Path:
     truth = {q.name: q.cam_to_world for q in queries}
     if args.command == "examples":
         names = args.names or [p.parent.name for p in args.pairs]
-        ranked = tuple(pairs_to_retrieval(read_pairs(p)) for p in args.pairs)
-        plot_examples(args.output, tuple(names), ranked, load_labels(args.labels),
-                      args.scene / "sessions", places, args.global_descriptors, n=args.num)
+        with about("--pairs"):
+            ranked = tuple(pairs_to_retrieval(read_pairs(p)) for p in args.pairs)
+        with about("--labels"):
+            labels = load_labels(args.labels)
+        plot_examples(args.output, tuple(names), ranked, labels, args.scene / "sessions", places,
+                      args.global_descriptors, n=args.num)
     elif args.command == "matches":
-        plot_localized_matches(args.output, args.name, queries,
-                               pairs_to_retrieval(read_pairs(args.pairs)),
-                               read_results(args.results), load_model(args.reference_sfm),
-                               args.scene / "sessions", args.features, args.matches, places,
-                               args.num_loc)
+        estimates = read_estimates(args, truth)
+        with about("--pairs"):
+            retrieval = pairs_to_retrieval(read_pairs(args.pairs))
+        with about("--reference_sfm"):
+            reconstruction = load_model(args.reference_sfm)
+        plot_localized_matches(args.output, args.name, queries, retrieval, estimates,
+                               reconstruction, args.scene / "sessions", args.features,
+                               args.matches, places, args.num_loc)
     else:
+        estimates = read_estimates(args, truth)
         rooms = synthetic.load_scene_description(args.scene)["rooms"] if (
-            args.scene / "synthetic_scene.json").exists() else ()
-        plot_floormap(args.output, args.name, map_xyz, truth, read_results(args.results), places,
-                      z0, scene_floor_height(args.scene), rooms)
+            args.scene / synthetic.SCENE_FILE).exists() else ()
+        plot_floormap(args.output, args.name, map_xyz, truth, estimates, places, z0,
+                      scene_floor_height(args.scene), rooms)
     return args.output
 
 
 if __name__ == "__main__":
-    main()
+    cli()

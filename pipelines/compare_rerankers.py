@@ -19,6 +19,8 @@ from pathlib import Path
 from typing import Sequence
 
 from gcsa_hloc import evaluate, logger, train
+from gcsa_hloc.errors import (FormatError, UnknownNameError, UserError, command, existing_dir,
+                              existing_file, output_dir)
 
 # table label -> (method, training conf overrides)
 VARIANTS: dict[str, tuple[str, dict]] = {
@@ -30,27 +32,42 @@ VARIANTS: dict[str, tuple[str, dict]] = {
 }
 
 
+INPUTS = ("fit", "select", "val", "global_descriptors", "side_info")
+
+
 def run_inputs(results: Path, outputs: Path | None = None) -> dict[str, Path]:
     """The labels, descriptors and side info of a lamar_localize run, from its results.json
     (step folders relative to the run's outputs root, by default three levels above it)."""
     results = Path(results)
-    if not results.is_file():
-        raise FileNotFoundError(f"Results file {results} does not exist.")
+    existing_file("--results", results)
+    existing_dir("--outputs", outputs)
     try:
-        steps = json.loads(results.read_text())["steps"]
-    except (ValueError, KeyError, TypeError):
-        raise ValueError(f"{results} is not the results.json of a lamar_localize run "
-                         "(no 'steps' entry).") from None
+        steps = json.loads(results.read_text()).get("steps")
+    except (ValueError, AttributeError):  # not JSON (emptied, truncated), or not a dict
+        steps = None
+    if not isinstance(steps, dict) or not all(isinstance(v, str) for v in steps.values()):
+        raise FormatError(f"--results: {results} is not the results.json of a lamar_localize "
+                          "run (no 'steps' entry of step folders; emptied or truncated?).")
     missing = sorted({"labels_train", "labels_val", "global", "side_info"} - set(steps))
     if missing:
-        raise ValueError(f"The run of {results} has no {missing} step: run it with a learned "
-                         "re-ranker (gcsa or csa) on query sessions with ground truth.")
+        raise UserError(f"--results: the run of {results} has no {missing} step: run it with a "
+                        "learned re-ranker (gcsa or csa) on query sessions with ground truth.")
     root = Path(outputs) if outputs is not None else results.parents[2]
     return {"fit": root / steps["labels_train"] / "labels-fit.npz",
             "select": root / steps["labels_train"] / "labels-select.npz",
             "val": root / steps["labels_val"] / "labels.npz",
             "global_descriptors": root / steps["global"] / "global-feats.h5",
             "side_info": root / steps["side_info"] / "side_info.h5"}
+
+
+def check_inputs(found: dict[str, Path]) -> None:
+    """Refuse inputs that training or evaluation would fail on, before the first training:
+    labels that do not load, descriptors or side info lacking a labelled image."""
+    labels = [train.read_labels(found[k], f"--{k}") for k in ("fit", "select", "val")]
+    names = train.labelled_images(labels)
+    train.check_h5_images("--global_descriptors", [found["global_descriptors"]], names,
+                          "global_descriptor")
+    train.check_h5_images("--side_info", [found["side_info"]], names)
 
 
 def main(
@@ -62,15 +79,20 @@ def main(
 ) -> dict:
     """Train the variants (cached in compare/ beside `results`) and return evaluate.main's
     report; `inputs` (fit, select, val, global_descriptors, side_info) override the run's."""
-    found = run_inputs(results, outputs)
-    found.update({k: Path(v) for k, v in inputs.items() if v is not None})
-    fit, select, val = found["fit"], found["select"], found["val"]
-    global_descriptors, side_info = found["global_descriptors"], found["side_info"]
-    fitted = train.fit_to_labels(train.CONFS[train_conf], fit)
+    if train_conf not in train.CONFS:
+        raise UnknownNameError(f"--train_conf: unknown conf {train_conf!r}; choose from "
+                               f"{sorted(train.CONFS)}.")
     unknown = sorted(set(variants or ()) - set(VARIANTS))
     if unknown:
-        raise ValueError(f"Unknown variants {unknown}; choose from {sorted(VARIANTS)}.")
+        raise UnknownNameError(f"--variants: unknown {unknown}; choose from {sorted(VARIANTS)}.")
+    found = run_inputs(results, outputs)
+    found.update({k: Path(v) for k, v in inputs.items() if v is not None})
+    check_inputs(found)
+    fit, select, val = found["fit"], found["select"], found["val"]
+    global_descriptors, side_info = found["global_descriptors"], found["side_info"]
+    fitted = train.fit_to_labels(train.CONFS[train_conf], fit, "--fit")
     compare = Path(results).parent / "compare"
+    output_dir("--results", compare)
     checkpoints = {}
     for label in variants or VARIANTS:
         method, overrides = VARIANTS[label]
@@ -86,7 +108,9 @@ def main(
                          side_info=side_info, checkpoints=checkpoints)
 
 
+@command
 def cli(argv: Sequence[str] | None = None) -> dict:
+    """Entry point of `python -m pipelines.compare_rerankers`."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--results", type=Path, required=True,
                         help="results.json of a pipelines.lamar_localize run")
@@ -100,12 +124,8 @@ def cli(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--train_conf", default="cpu", choices=sorted(train.CONFS))
     parser.add_argument("--variants", nargs="+", choices=sorted(VARIANTS))
     args = parser.parse_args(argv)
-    try:
-        return main(args.results, args.outputs, args.train_conf, args.variants, fit=args.fit,
-                    select=args.select, val=args.val, global_descriptors=args.global_descriptors,
-                    side_info=args.side_info)
-    except (ValueError, FileNotFoundError) as e:
-        raise SystemExit(f"error: {e}") from e
+    return main(args.results, args.outputs, args.train_conf, args.variants,
+                **{k: getattr(args, k) for k in INPUTS})
 
 
 if __name__ == "__main__":

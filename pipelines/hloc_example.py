@@ -26,13 +26,14 @@ from functools import partial
 from pathlib import Path
 from typing import Sequence
 
-import pycolmap
-
 from gcsa_hloc import (features, global_features, localize, logger, matching, pairs_from_gcsa,
-                       side_info)
+                       side_info, train)
+from gcsa_hloc.errors import (MissingInputError, UserError, about, command, existing_dir,
+                              existing_file, output_dir, positive)
 from gcsa_hloc.evaluate import POSE_THRESHOLDS, pose_errors, pose_recall
 from gcsa_hloc.hloc_export import QUERY_GT, QUERY_LIST, REFERENCE
-from gcsa_hloc.io import read_image_list, write_top_pairs
+from gcsa_hloc.io import read_image_list, read_model, write_top_pairs
+from gcsa_hloc.model import read_checkpoint
 from pipelines import train_from_sfm
 
 try:
@@ -81,39 +82,70 @@ def recall_table(results: Path, gt: dict, label: str) -> dict:
     return table
 
 
-def main(argv: Sequence[str] | None = None) -> dict:
-    """Run the script; returns {reranker: {num_loc: {session: recall}}}."""
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--dataset", type=Path, required=True, help="hloc-layout dataset folder")
     parser.add_argument("--outputs", type=Path, required=True)
     parser.add_argument("--reranker", nargs="+", default=["gcsa"], choices=["none", "gcsa"])
     parser.add_argument("--checkpoint", type=Path, help="GCSA checkpoint (skips training)")
-    parser.add_argument("--local_features", default=features.DEFAULT_CONF)
-    parser.add_argument("--matcher", default=matching.DEFAULT_CONF)
+    parser.add_argument("--local_features", default=features.DEFAULT_CONF,
+                        choices=sorted(local_confs))
+    parser.add_argument("--matcher", default=matching.DEFAULT_CONF, choices=sorted(matcher_confs))
     parser.add_argument("--label_matcher",
                         help="matcher of the GCSA labels (default: LightGlue on CUDA, else mnn)")
-    parser.add_argument("--train_conf", help="GCSA training conf (default: by size and device)")
+    parser.add_argument("--train_conf", choices=sorted(train.CONFS),
+                        help="GCSA training conf (default: by size and device)")
     parser.add_argument("--num_map_pairs", type=int, default=5)
     parser.add_argument("--num_loc", type=int, nargs="+", default=[10],
                         help="retrieved images per query (several: one localization each)")
     parser.add_argument("--num_candidates", type=int, default=100)
-    args = parser.parse_args(argv)
-    try:
-        return run(args)
-    except (ValueError, KeyError, FileNotFoundError) as err:  # FormatError is a ValueError
-        raise SystemExit(f"error: {err.args[0] if err.args else err}") from err
+    return parser.parse_args(argv)
+
+
+@command
+def cli(argv: Sequence[str] | None = None) -> dict:
+    """Run the script; returns {reranker: {num_loc: {session: recall}}}."""
+    return run(parse_args(argv))
+
+
+def check_args(args: argparse.Namespace) -> tuple[list[str], list[str], dict | None]:
+    """Refuse bad flags and a dataset not in hloc's layout before any step runs; returns the
+    database (posed reference model) and query image names, and the query ground truth (None
+    without queries_gt.txt)."""
+    positive("--num_map_pairs", args.num_map_pairs)
+    positive("--num_candidates", args.num_candidates)
+    for k in args.num_loc:
+        positive("--num_loc", k)
+    if args.label_matcher is not None:
+        matching.check_conf(args.label_matcher, "--label_matcher")
+    existing_file("--checkpoint", args.checkpoint)
+    if args.checkpoint is not None:
+        with about("--checkpoint"):
+            read_checkpoint(args.checkpoint)
+    output_dir("--outputs", args.outputs)
+    existing_dir("--dataset", args.dataset)
+    for path in (args.dataset / "images", args.dataset / REFERENCE, args.dataset / QUERY_LIST):
+        if not path.exists():
+            raise MissingInputError(f"--dataset: {path} does not exist: is {args.dataset} in "
+                                    "hloc's layout (python -m gcsa_hloc.hloc_export)?")
+    with about("--dataset"):
+        db_names = sorted(im.name for im in read_model(args.dataset / REFERENCE).images.values())
+        query_names = read_image_list(args.dataset / QUERY_LIST)
+        gt = localize.read_results(args.dataset / QUERY_GT) if (
+            args.dataset / QUERY_GT).exists() else None
+    if not db_names or not query_names:
+        raise UserError(f"--dataset: {args.dataset} has no "
+                        f"{'database' if not db_names else 'query'} image.")
+    return db_names, query_names, gt
 
 
 def run(args: argparse.Namespace) -> dict:
     """The script's steps for parsed arguments (module docstring)."""
+    db_names, query_names, gt = check_args(args)
     dataset, outputs = args.dataset, args.outputs
     images = dataset / "images"
     reference = dataset / REFERENCE  # posed database images, no points (hloc's sfm_empty)
     queries = dataset / QUERY_LIST
-    for path in (images, reference, queries):
-        if not path.exists():
-            raise FileNotFoundError(f"{path} does not exist: is {dataset} in hloc's layout "
-                                    "(python -m gcsa_hloc.hloc_export)?")
     outputs.mkdir(parents=True, exist_ok=True)
     localize.quiet_colmap()
     feature_conf = local_confs[args.local_features]
@@ -122,8 +154,6 @@ def run(args: argparse.Namespace) -> dict:
     sfm_pairs = outputs / f"pairs-db-retrieval{args.num_map_pairs}.txt"
     reference_sfm = outputs / f"sfm_{args.local_features}+{args.matcher}"
 
-    db_names = sorted(im.name for im in pycolmap.Reconstruction(reference).images.values())
-    query_names = read_image_list(queries)
     feature_path = extract(feature_conf, images, outputs, image_list=db_names + query_names)
     global_descriptors = global_features.main(
         global_features.DEFAULT_CONF, feature_path, outputs, image_list=db_names + query_names,
@@ -139,7 +169,6 @@ def run(args: argparse.Namespace) -> dict:
     if not (reference_sfm / "points3D.bin").exists():
         triangulate(reference_sfm, reference, images, sfm_pairs, feature_path, sfm_matches)
 
-    gt = localize.read_results(dataset / QUERY_GT) if (dataset / QUERY_GT).exists() else None
     print(f"{'re-ranker':<14}{'session':<22}{'#q':>4}" + "".join(
         f"{f'({d:g}°, {m:g}m)':>14}" for d, m in POSE_THRESHOLDS))
     report: dict = {}
@@ -171,4 +200,4 @@ def run(args: argparse.Namespace) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    cli()

@@ -40,7 +40,10 @@ from gcsa_hloc import (
 )
 from gcsa_hloc.capture import Capture, ImageRecord, reconstruction_from_images
 from gcsa_hloc.evaluate import load_labels, pose_errors, pose_recall, ranked_relevance, retrieval_metrics
+from gcsa_hloc.errors import (UnknownNameError, UserError, about, command, existing_dir,
+                              existing_file, output_dir, output_file, positive)
 from gcsa_hloc.io import FormatError, pairs_to_retrieval, read_pairs, write_top_pairs
+from gcsa_hloc.model import read_checkpoint
 from gcsa_hloc.rerank import LEARNED, RERANKERS
 from gcsa_hloc.steps import Step, Steps
 from pipelines import report
@@ -95,14 +98,14 @@ def select_query_sessions(capture: Capture, requested: Sequence[str] | None) -> 
     if requested:
         missing = [s for s in requested if s not in capture.session_ids]
         if missing:
-            raise FormatError(
-                f"Query session(s) {missing} are not in {capture.root}/sessions "
+            raise UnknownNameError(
+                f"--queries: session(s) {missing} are not in {capture.root}/sessions "
                 f"(found {capture.session_ids})."
             )
         return list(dict.fromkeys(requested))
     found = [s for s in capture.session_ids if s.startswith("query_val")]
     if not found:
-        raise FormatError(f"{capture.root} has no query_val_* session; pass --queries.")
+        raise UserError(f"{capture.root} has no query_val_* session; pass --queries.")
     return found
 
 
@@ -149,7 +152,8 @@ def resolve_rerankers(names: Sequence[str]) -> list[str]:
         return list(RERANKERS)
     unknown = [n for n in names if n not in RERANKERS]
     if unknown:
-        raise SystemExit(f"error: unknown re-ranker(s) {unknown}; choose from {sorted(RERANKERS)} or all")
+        raise UnknownNameError(f"--reranker: unknown re-ranker(s) {unknown}; choose from "
+                               f"{sorted(RERANKERS)} or all")
     return list(dict.fromkeys(names))
 
 
@@ -191,7 +195,7 @@ def local_conf(args: argparse.Namespace) -> dict | str:
     if args.max_keypoints is None:
         return conf
     if not isinstance(conf, dict):
-        raise SystemExit("error: --max_keypoints applies to our own local feature confs only")
+        raise UserError("--max_keypoints applies to our own local feature confs only")
     return {**conf, "model": {**conf["model"], "max_num_keypoints": args.max_keypoints}}
 
 
@@ -393,31 +397,58 @@ def start(args: argparse.Namespace) -> Run:
     capture = Capture(scene)
     query_sessions = select_query_sessions(capture, args.queries)
     if args.map_session not in capture.session_ids:
-        raise FormatError(f"The map session {args.map_session} is not in {scene}/sessions "
-                          f"(found {capture.session_ids}).")
+        raise UnknownNameError(f"--map_session: {args.map_session} is not in {scene}/sessions "
+                               f"(found {capture.session_ids}).")
     with timer("read capture"):
         map_images = [r for r in capture.session(args.map_session).images()
                       if r.cam_to_world is not None]
         queries = {sid: capture.session(sid).query_images() for sid in query_sessions}
     if not map_images:
-        raise FormatError(f"The session {args.map_session} of {scene} has no image with a known pose.")
+        raise FormatError(f"--map_session: the session {args.map_session} of {scene} has no "
+                          f"image with a known pose.")
+    empty = [sid for sid, recs in queries.items() if not recs]
+    if empty:
+        raise UserError(f"--queries: the session(s) {empty} of {scene} hold no query image.")
     evaluated = [sid for sid in query_sessions if capture.session(sid).ground_truth_available()]
     for sid in sorted(set(query_sessions) - set(evaluated)):
         logger.warning("Session %s has no ground truth: its poses are written, not evaluated.", sid)
     return Run(args, Steps(args.outputs), timer, scene, capture, map_images, queries, evaluated)
 
 
+def check_args(args: argparse.Namespace) -> None:
+    """Refuse bad flags before any work: counts, conf and re-ranker names, paths, checkpoints."""
+    for flag in ("num_candidates", "num_pairs_map", "num_label_candidates", "max_train_queries",
+                 "max_keypoints"):
+        positive(f"--{flag}", getattr(args, flag))
+    for k in args.num_loc:
+        positive("--num_loc", k)
+    positive("--seed", args.seed, zero=True)
+    resolve_rerankers(args.reranker)
+    features.check_conf(args.local_features, "--local_features")
+    global_features.check_conf(args.global_features, "--global_features")
+    matching.check_conf(args.matcher, "--matcher")
+    matching.check_conf(args.label_matcher, "--label_matcher")
+    local_conf(args)
+    existing_dir("--scene_dir", args.scene_dir)
+    output_dir("--outputs", args.outputs)
+    output_file("--json", args.json)
+    for flag in ("checkpoint", "csa_checkpoint"):
+        existing_file(f"--{flag}", getattr(args, flag))
+        if getattr(args, flag) is not None:
+            with about(f"--{flag}"):
+                read_checkpoint(getattr(args, flag))
+
+
+@command
 def main(argv: Sequence[str] | None = None) -> dict:
     """Run the whole pipeline; returns the results dict written to the JSON file.
 
-    Bad input (not a LaMAR scene, a malformed file, a checkpoint for other descriptors, ...)
-    ends in SystemExit with the message, so the CLI exits non-zero without a traceback."""
+    Bad input (a flag, not a LaMAR scene, a malformed file, a checkpoint for other
+    descriptors, ...) is checked as early as it can be and ends in one `error:` line and exit 1
+    (see gcsa_hloc.errors); Ctrl-C ends in one line, and a re-run resumes."""
     args = parse_args(argv)
-    try:
-        return run(args)
-    except (ValueError, FileNotFoundError) as e:  # FormatError is a ValueError
-        logger.debug("Pipeline stopped by bad input.", exc_info=True)
-        raise SystemExit(f"error: {e}") from e
+    check_args(args)
+    return run(args)
 
 
 def run(args: argparse.Namespace) -> dict:

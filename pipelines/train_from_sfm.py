@@ -28,7 +28,11 @@ from typing import Sequence
 import torch
 
 from gcsa_hloc import evaluate, ground_truth, logger, side_info, train
+from gcsa_hloc.affinity import AFFINITIES, check_names
+from gcsa_hloc.errors import (UnknownNameError, UserError, about, command, existing_dir,
+                              existing_file, output_dir, positive)
 from gcsa_hloc.io import atomic_path, list_h5_names
+from gcsa_hloc.matching import check_conf as check_matcher
 from gcsa_hloc.rerank import get_reranker
 from gcsa_hloc.steps import Steps
 
@@ -48,8 +52,8 @@ def supported_affinities(side_path: Path, model_names: Sequence[str]) -> list[st
     """The side affinities a side-info file supports for a model (see the module docstring)."""
     side = side_info.load_side_info(side_path, list(model_names))
     if not bool(side.has_pose.all()):
-        raise ValueError(f"{side_path} lacks the pose of some model images: write it with "
-                         "`python -m gcsa_hloc.side_info --db_model <reference_sfm>`.")
+        raise UserError(f"--side_info: {side_path} lacks the pose of some model images: write it "
+                        "with `python -m gcsa_hloc.side_info --db_model <reference_sfm>`.")
     affinities = ["positional-db"]
     if bool(side.has_radio.any()):
         affinities.append("radio")
@@ -57,6 +61,40 @@ def supported_affinities(side_path: Path, model_names: Sequence[str]) -> list[st
     if others and bool(side_info.load_side_info(side_path, others).has_heading.any()):
         affinities.append("heading")
     return affinities
+
+
+def check_inputs(reference_sfm: Path, features: Path, global_descriptors: Path, output: Path,
+                 side_info_path: Path | None, train_conf: str | None,
+                 affinities: Sequence[str] | None, num_candidates: int | None,
+                 matcher: str | None, matches: Path | None, exclude_frames: int,
+                 max_queries: int | None, seed: int) -> list[str]:
+    """Refuse bad flags, paths and files before the first step runs; returns the names of the
+    posed model images."""
+    if train_conf is not None and train_conf not in train.CONFS:
+        raise UnknownNameError(f"--train_conf: unknown conf {train_conf!r}; choose from "
+                               f"{sorted(train.CONFS)}.")
+    with about("--affinities"):
+        check_names(affinities or [])
+    if matcher is not None:
+        check_matcher(matcher, "--matcher")
+    positive("--num_candidates", num_candidates)
+    positive("--exclude_frames", exclude_frames, zero=True)
+    positive("--max_queries", max_queries)
+    positive("--seed", seed, zero=True)
+    existing_dir("--reference_sfm", reference_sfm)
+    output_dir("--output", output)
+    if Path(output).resolve() == Path(reference_sfm).resolve():
+        raise UserError(f"--output: {output} is the --reference_sfm folder; pass another one.")
+    with about("--reference_sfm"):
+        names, _, _ = ground_truth.posed_model_images(Path(reference_sfm))
+    model = f"the model {reference_sfm}"
+    train.check_h5_images("--features", [features], names, "keypoints", model)
+    train.check_h5_images("--global_descriptors", [global_descriptors], names,
+                          "global_descriptor", model)
+    if side_info_path is not None:
+        train.check_h5_images("--side_info", [side_info_path], names, of=model)
+    existing_file("--matches", matches)
+    return names
 
 
 def main(
@@ -78,7 +116,9 @@ def main(
     none and gcsa, ...} (also written to `output/result.json`)."""
     start = time.perf_counter()
     output = Path(output)
-    names, _, _ = ground_truth.posed_model_images(Path(reference_sfm))
+    names = check_inputs(reference_sfm, features, global_descriptors, output, side_info_path,
+                         train_conf, affinities, num_candidates, matcher, matches,
+                         exclude_frames, max_queries, seed)
     steps = Steps(output)  # every file keyed by the content of what it read
     model_id = steps.digests.tree(reference_sfm, sorted(p for p in Path(reference_sfm).iterdir()
                                                         if p.is_file()))
@@ -150,7 +190,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         help="side-info file with database poses (and radio / query headings)")
     parser.add_argument("--train_conf", choices=sorted(train.CONFS),
                         help="default: lamar on CUDA, else tiny (< 100 images) or cpu")
-    parser.add_argument("--affinities", nargs="*", help="override the supported affinities")
+    parser.add_argument("--affinities", nargs="*", choices=AFFINITIES,
+                        help="override the supported affinities")
     parser.add_argument("--num_candidates", type=int, help="labelled candidates per query")
     parser.add_argument("--matcher", help="label matcher (default: LightGlue on CUDA, else mnn)")
     parser.add_argument("--matches", type=Path, help="existing matches of the labelled pairs")
@@ -160,15 +201,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
+@command
 def cli(argv: Sequence[str] | None = None) -> dict:
-    """Entry point; bad input exits with one line, no traceback."""
+    """Entry point of `python -m pipelines.train_from_sfm`."""
     args = parse_args(argv)
-    try:
-        return main(args.reference_sfm, args.features, args.global_descriptors, args.output,
-                    args.side_info, args.train_conf, args.affinities, args.num_candidates,
-                    args.matcher, args.matches, args.exclude_frames, args.max_queries, args.seed)
-    except (ValueError, KeyError, FileNotFoundError) as err:  # FormatError is a ValueError
-        raise SystemExit(f"error: {err.args[0] if err.args else err}") from err
+    return main(args.reference_sfm, args.features, args.global_descriptors, args.output,
+                args.side_info, args.train_conf, args.affinities, args.num_candidates,
+                args.matcher, args.matches, args.exclude_frames, args.max_queries, args.seed)
 
 
 if __name__ == "__main__":

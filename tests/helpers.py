@@ -27,3 +27,12 @@ def shared_features(tmp_path_factory, scene: Path, names: list[str]) -> Path:
     path = tmp_path_factory.getbasetemp() / "shared-features" / "feats.h5"
     return features.main(features.DEFAULT_CONF, scene / "sessions", image_list=names,
                          feature_path=path)
+
+
+def replace_line(path: Path, contains: str, new: str) -> int:
+    """Replace the first line of `path` containing `contains` by `new`; its line number."""
+    lines = path.read_text().splitlines()
+    i = next(i for i, line in enumerate(lines) if contains in line)
+    lines[i] = new
+    path.write_text("\n".join(lines) + "\n")
+    return i + 1

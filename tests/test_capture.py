@@ -9,6 +9,7 @@ import pytest
 from gcsa_hloc import capture
 from gcsa_hloc.capture import Capture, RadioMeasurements, reconstruction_from_images
 from gcsa_hloc.io import FormatError
+from helpers import replace_line
 
 FIXTURE = Path(__file__).parent / "fixtures" / "lamar_quirks"
 IOS = "ios_2022-01-25_14.34.24_002"
@@ -42,15 +43,6 @@ def scene_copy(tmp_path) -> Path:
 
 def by_name(records):
     return {r.name: r for r in records}
-
-
-def replace_line(path: Path, contains: str, new: str) -> int:
-    """Replace the first line of `path` containing `contains` by `new`; its line number."""
-    lines = path.read_text().splitlines()
-    i = next(i for i, line in enumerate(lines) if contains in line)
-    lines[i] = new
-    path.write_text("\n".join(lines) + "\n")
-    return i + 1
 
 
 def test_not_a_scene(tmp_path):

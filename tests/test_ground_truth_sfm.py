@@ -114,7 +114,7 @@ def test_cli(labelled, tmp_path, capsys):
     assert "not allowed with" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         ground_truth.parse_args(["--reference_sfm", "b", "--mode", "val", *common])
-    with pytest.raises(SystemExit, match="^error: Reference model .*missing does not exist"):
+    with pytest.raises(SystemExit, match="^error: --reference_sfm: .*missing does not exist"):
         ground_truth.cli(["--reference_sfm", str(tmp_path / "missing"), *common])
     args = ground_truth.parse_args(["--reference_sfm", str(export), "--exclude_frames", "3",
                                     *common])

@@ -25,7 +25,7 @@ def run(tiny_scene, tmp_path_factory):
     outputs = root / "outputs"
     outputs.mkdir()
     shutil.copy(shared, outputs / f"{features.confs[features.DEFAULT_CONF]['output']}.h5")
-    report = hloc_example.main(
+    report = hloc_example.cli(
         ["--dataset", str(dataset), "--outputs", str(outputs), "--reranker", "none", "gcsa",
          "--matcher", "mnn", "--train_conf", "tiny", "--num_loc", "1", "10"])
     return dataset, outputs, report
@@ -71,7 +71,7 @@ def test_pairs_and_checkpoint(run):
 
 def test_bad_dataset_is_one_line(tmp_path):
     with pytest.raises(SystemExit, match="^error: .*hloc's layout"):
-        hloc_example.main(["--dataset", str(tmp_path), "--outputs", str(tmp_path / "o")])
+        hloc_example.cli(["--dataset", str(tmp_path), "--outputs", str(tmp_path / "o")])
 
 
 def test_affinities_follow_the_side_information(tiny_scene, tmp_path):

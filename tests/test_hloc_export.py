@@ -9,7 +9,7 @@ import pytest
 
 from gcsa_hloc import hloc_export
 from gcsa_hloc.capture import Capture
-from gcsa_hloc.io import FormatError
+from gcsa_hloc.errors import UnknownNameError
 from gcsa_hloc.localize import read_results
 
 
@@ -79,7 +79,7 @@ def test_existing_export_is_kept_unless_overwrite(exported, tiny_scene):
 
 
 def test_bad_input(tiny_scene, tmp_path):
-    with pytest.raises(FormatError, match="query_val_nope"):
+    with pytest.raises(UnknownNameError, match="query_val_nope"):
         hloc_export.main(tiny_scene, tmp_path / "x", query_sessions=["query_val_nope"])
     assert not (tmp_path / "x").exists()
     proc = subprocess.run([sys.executable, "-m", "gcsa_hloc.hloc_export", "--scene",

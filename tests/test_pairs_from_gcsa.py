@@ -243,10 +243,18 @@ def test_bad_inputs_via_cli(files, scene, tmp_path):
     partial = write_side(tmp_path / "partial.h5", {n: None for n in scene["names"][:5]})
     msg = run_cli([*g, "--reranker", "radio_filter", "--side_info", partial], out)
     assert "lacks" in msg and "image(s)" in msg
+
+
+def test_gcsa_without_radio_warns_and_runs(scene, tmp_path, caplog):
+    """A side-info file without radio: the radio affinities are empty, the positional ones
+    still count (it used to be refused)."""
     posed_only = write_side(tmp_path / "posed.h5", {n: look(0, 0) for n in scene["names"]})
-    msg = run_cli([*g, "--reranker", "gcsa", "--checkpoint", scene["ckpt"], "--num_candidates", 10,
-                   "--side_info", posed_only], out)
-    assert "no radio" in msg  # the checkpoint's affinities cannot be computed from this file
+    out = tmp_path / "out.txt"
+    main(scene["global_"], out, 3, query_prefix="query_val", db_prefix="map/", reranker="gcsa",
+         checkpoint=scene["ckpt"], num_candidates=10, side_info=posed_only)
+    assert len(read_pairs(out)) == 3 * len([n for n in scene["names"] if n.startswith("query_val")])
+    warnings = [r.getMessage() for r in caplog.records if "no radio" in r.getMessage()]
+    assert len(warnings) == 1 and "from the pose only" in warnings[0]
 
 
 def test_cli_exit_code_in_a_subprocess(files, tmp_path):

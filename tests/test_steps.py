@@ -167,3 +167,22 @@ def test_an_atomic_write_removes_what_a_killed_writer_of_the_same_file_left(tmp_
         tmp.write_text("whole")
     assert not stale.exists() and other.exists()  # only the same file's leftovers
     assert (tmp_path / "a.txt").read_text() == "whole"
+
+
+def test_an_output_edited_or_removed_by_hand_redoes_the_step(tmp_path, caplog):
+    steps = Steps(tmp_path)
+    step = steps.step("localization", "q", {"k": 1})
+    (step / "results.txt").write_text("q.jpg 1 0 0 0 0 0 0\n")
+    (step / "poses").mkdir()
+    (step / "poses" / "p.txt").write_text("pose\n")
+    step.finish()
+    again = Steps(tmp_path).step("localization", "q", {"k": 1})
+    assert again.done
+    (again / "results.txt").write_text("")  # emptied by hand
+    with caplog.at_level("WARNING"):
+        assert not again.done
+    assert "results.txt" in caplog.text
+    (again / "results.txt").write_text("q.jpg 1 0 0 0 0 0 0\n")
+    assert again.done  # the same content again
+    (again / "poses" / "p.txt").unlink()
+    assert not again.done

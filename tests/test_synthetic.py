@@ -286,11 +286,11 @@ def test_every_cli_flag_reaches_the_parameters(monkeypatch, tmp_path):
         new = v + 1 if isinstance(v, int) else v * 1.5 + 0.25
         argv += [f"--{k}", str(new)]
         expected[k] = new
-    synthetic.main(argv)
+    synthetic.cli(argv)
     assert seen["seed"] == 7 and seen["root"] == tmp_path
     assert {k: seen[k] for k in expected} == expected
     with pytest.raises(SystemExit):
-        synthetic.main(["--output", str(tmp_path), "--preset", "nope"])
+        synthetic.cli(["--output", str(tmp_path), "--preset", "nope"])
     with pytest.raises(ValueError, match="no_such_param"):
         synthetic.resolve_params("tiny", no_such_param=1)
 
@@ -300,7 +300,7 @@ def test_overrides_take_effect(tmp_path):
                 hololens_queries=1, query_hololens_subsessions=1, map_phone_subsessions=1,
                 map_hololens_subsessions=2, wifi_aps_per_floor=2, bt_beacons_per_floor=1,
                 radioless_query_subsessions=0)
-    root = synthetic.main(["--output", str(tmp_path / "s"), "--preset", "tiny"]
+    root = synthetic.cli(["--output", str(tmp_path / "s"), "--preset", "tiny"]
                           + [f"--{k}={v}" for k, v in over.items()])
     s = root / "sessions"
     rooms = synthetic.load_image_rooms(root)

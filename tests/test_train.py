@@ -2,6 +2,7 @@
 import socket
 from pathlib import Path
 
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -36,7 +37,9 @@ def make_toy(root: Path, labels_fn=None, seed=0, M=240, clusters=24, N=40):
     names = np.array([f"map/raw_data/{i:04d}.jpg" for i in range(M)])
     write_global_descriptors(root / "desc.h5", names, desc)
     np.save(root / "clusters.npy", cl)
-    (root / "side.h5").write_bytes(cl.tobytes())  # stand-in: side_from_clusters reads clusters.npy
+    with h5py.File(root / "side.h5", "w") as fd:  # stand-in: side_from_clusters reads clusters.npy
+        for name, c in zip(names, cl):
+            fd.create_dataset(f"{name}/place", data=c)
     for split, q in (("train", np.arange(2 * M // 3)), ("val", np.arange(2 * M // 3, M))):
         sim = desc[q] @ desc.T
         sim[np.arange(len(q)), q] = -np.inf

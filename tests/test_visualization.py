@@ -141,24 +141,24 @@ def test_cli_writes_each_picture(pictures, tmp_path):
     scene, out, results, _ = pictures
     pairs = [next(out.glob(f"pairs/query-{n}-*/pairs.txt")) for n in ("none", "gcsa")]
     labels = out / results["steps"]["labels_val"] / "labels.npz"
-    png = viz.main(["examples", "--scene", str(scene), "--pairs", *map(str, pairs),
+    png = viz.cli(["examples", "--scene", str(scene), "--pairs", *map(str, pairs),
                     "--names", "none", "gcsa", "--labels", str(labels), "--num", "1",
                     "--output", str(tmp_path / "ex.png")])
     fixed, broken = viz.select_examples(load_labels(labels),
                                         *[pairs_to_retrieval(read_pairs(p)) for p in pairs], n=1)
     assert png_size(png) == viz.examples_size(len(fixed) + len(broken), 5)
     loc = out / results["rerankers"]["gcsa"]["poses"]["top1"] / "results.txt"
-    png = viz.main(["floormap", "--scene", str(scene), "--results", str(loc), "--name", "gcsa",
+    png = viz.cli(["floormap", "--scene", str(scene), "--results", str(loc), "--name", "gcsa",
                     "--output", str(tmp_path / "floor.png")])
     assert png_size(png)[0] == 1100
     feats = out / results["steps"]["features"] / "features.h5"
     matches = out / results["steps"]["matches"] / "matches.h5"
-    png = viz.main(["matches", "--scene", str(scene), "--results", str(loc),
+    png = viz.cli(["matches", "--scene", str(scene), "--results", str(loc),
                     "--pairs", str(pairs[1].with_name("pairs-top1.txt")),
                     "--reference_sfm", str(out / results["steps"]["sfm"] / "model"),
                     "--features", str(feats), "--matches", str(matches),
                     "--output", str(tmp_path / "m.png")])
     assert png_size(png) == viz.matches_size()
     with pytest.raises(SystemExit, match="error: .*does not exist"):
-        viz.main(["floormap", "--scene", str(scene), "--results", str(tmp_path / "nope.txt"),
+        viz.cli(["floormap", "--scene", str(scene), "--results", str(tmp_path / "nope.txt"),
                   "--output", str(tmp_path / "x.png")])

@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .. import logger
+from ..errors import UnknownNameError
 from .base import Reranker, order_by
 from .learned import CSAReranker, GCSAReranker
 from .none import NoRerank
@@ -26,7 +27,7 @@ LEARNED = ("csa", "gcsa")
 def get_reranker(name: str, conf: dict | None = None, checkpoint: Path | str | None = None) -> Reranker:
     """The re-ranker `name` with conf overrides (learned ones need a `checkpoint`)."""
     if name not in RERANKERS:
-        raise ValueError(f"Unknown re-ranker {name!r}; choose from {sorted(RERANKERS)}.")
+        raise UnknownNameError(f"Unknown re-ranker {name!r}; choose from {sorted(RERANKERS)}.")
     if name in LEARNED:
         return RERANKERS[name](conf, checkpoint)
     if checkpoint is not None:

@@ -11,7 +11,9 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
-from ..affinity import NEEDS, batch_affinities, check_names
+from .. import logger
+from ..affinity import NEEDS, batch_affinities, check_conf, check_names
+from ..errors import FormatError, UserError
 from .base import Reranker, order_by
 
 
@@ -26,7 +28,7 @@ class GCSAReranker(Reranker):
         from ..model import load_checkpoint
 
         if checkpoint is None:
-            raise ValueError(f"Re-ranker {self.name} needs a checkpoint (--checkpoint).")
+            raise UserError(f"Re-ranker {self.name} needs a checkpoint (--checkpoint).")
         self.checkpoint = Path(checkpoint)
         device = self.conf["device"] or ("cuda" if torch.cuda.is_available() else "cpu")
         self.model, ckpt = load_checkpoint(self.checkpoint, map_location=device)
@@ -34,32 +36,60 @@ class GCSAReranker(Reranker):
         self.affinity = list(ckpt.get("affinity") or [])
         try:
             check_names(self.affinity)
-        except ValueError as err:
-            raise ValueError(f"Checkpoint {self.checkpoint}: {err}") from None
+            check_conf(ckpt.get("affinity_conf") or {})
+        except UserError as err:
+            raise FormatError(f"Checkpoint {self.checkpoint}: {err}") from None
         self.check_affinity(self.affinity)
         expected = self.conf["affinity"]
         if expected is not None and list(expected) != self.affinity:
-            raise ValueError(
+            raise UserError(
                 f"Checkpoint {self.checkpoint} was trained for affinities {self.affinity}, "
                 f"expected {list(expected)}: use a checkpoint for this affinity set."
             )
         # the affinities as trained (FoV radius, radio beta, ...), unless the conf overrides them
         self.affinity_conf = {**(ckpt.get("affinity_conf") or {}), **(self.conf["affinity_conf"] or {})}
+        if not self.affinity and self.name == "gcsa":
+            logger.warning("Checkpoint %s uses no side affinities: gcsa re-ranks from the "
+                           "descriptors alone (as csa).", self.checkpoint)
         self.needs = tuple(sorted({NEEDS[a][0] for a in self.affinity}))
         self.needs_query_side = any(NEEDS[a][1] == "all" for a in self.affinity)
         self.min_candidates = max(self.model.K, self.model.L)
 
+    def check_conf(self) -> None:
+        """The options' types (before the checkpoint is read); the affinity options' values."""
+        conf = self.conf
+        affinity, affinity_conf, device = conf["affinity"], conf["affinity_conf"], conf["device"]
+        if affinity is not None:
+            if not isinstance(affinity, list) or not all(isinstance(a, str) for a in affinity):
+                raise UserError(f"Option 'affinity' of re-ranker {self.name} (--reranker_conf) "
+                                f"must be a list of affinity names, not {affinity!r}.")
+            check_names(affinity)
+        if affinity_conf is not None:
+            if not isinstance(affinity_conf, dict):
+                raise UserError(f"Option 'affinity_conf' of re-ranker {self.name} "
+                                f"(--reranker_conf) must be an object, not {affinity_conf!r}.")
+            check_conf(affinity_conf)
+        if device is not None:
+            try:
+                kind = torch.device(device).type
+            except (RuntimeError, TypeError):
+                raise UserError(f"Option 'device' of re-ranker {self.name} (--reranker_conf) is "
+                                f"not a torch device: {device!r}.") from None
+            if kind == "cuda" and not torch.cuda.is_available():
+                raise UserError(f"Option 'device' of re-ranker {self.name} (--reranker_conf) is "
+                                f"{device!r}, but no CUDA device is available.")
+
     def check_affinity(self, affinity: list[str]) -> None:
-        """ValueError if this re-ranker cannot use a checkpoint with these affinities."""
+        """UserError if this re-ranker cannot use a checkpoint with these affinities."""
 
     def check(self, dim: int, num_candidates: int) -> None:
         if dim != self.model.input_dim:
-            raise ValueError(
+            raise UserError(
                 f"Checkpoint {self.checkpoint} expects {self.model.input_dim}-D global "
                 f"descriptors, the descriptor files hold {dim}-D ones."
             )
         if num_candidates < self.min_candidates:
-            raise ValueError(
+            raise UserError(
                 f"Checkpoint {self.checkpoint} re-ranks K={self.model.K} candidates (L="
                 f"{self.model.L}): --num_candidates {num_candidates} is too small "
                 f"(need >= {self.min_candidates}, and a database at least that large)."
@@ -90,7 +120,7 @@ class CSAReranker(GCSAReranker):
 
     def check_affinity(self, affinity: list[str]) -> None:
         if affinity or self.model.aff_dim:
-            raise ValueError(
+            raise UserError(
                 f"Checkpoint {self.checkpoint} uses side affinities {affinity}: it is a GCSA "
                 "checkpoint, use --reranker gcsa (csa takes visual-only checkpoints)."
             )

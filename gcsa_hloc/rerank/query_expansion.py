@@ -20,6 +20,9 @@ class AQE(Reranker):
     name = "aqe"
     default_conf = dict(k=5)
 
+    def check_conf(self) -> None:
+        self.check_number("k", integer=True)
+
     def weights(self, sim: Tensor) -> Tensor:
         """Weights (B, k) of the top-k candidates in the expanded query."""
         return torch.ones_like(sim)
@@ -39,6 +42,10 @@ class AlphaQE(AQE):
 
     name = "alpha_qe"
     default_conf = dict(k=5, alpha=3.0)
+
+    def check_conf(self) -> None:
+        super().check_conf()
+        self.check_number("alpha", low_included=True)
 
     def weights(self, sim: Tensor) -> Tensor:
         return sim.clamp(min=0) ** float(self.conf["alpha"])

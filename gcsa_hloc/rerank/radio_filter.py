@@ -24,6 +24,9 @@ class RadioFilter(Reranker):
     needs = ("radio",)
     needs_query_side = True
 
+    def check_conf(self) -> None:
+        self.check_number("fraction", high=1.0)
+
     def rerank(self, query: Tensor, candidates: Tensor, side=None, index=None) -> tuple[Tensor, Tensor]:
         self._require_side(side, index)
         B, N = candidates.shape[:2]

@@ -20,6 +20,11 @@ class SuperGlobal(Reranker):
     name = "superglobal"
     default_conf = dict(M=400, K=9, beta=0.15)
 
+    def check_conf(self) -> None:
+        self.check_number("M", integer=True)
+        self.check_number("K", integer=True)
+        self.check_number("beta", low_included=True)
+
     def rerank(self, query: Tensor, candidates: Tensor, side=None, index=None) -> tuple[Tensor, Tensor]:
         q, c = query.float(), candidates.float()
         B, N, D = c.shape
