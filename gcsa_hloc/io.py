@@ -82,7 +82,7 @@ def ensure_space(path: Path | str, nbytes: int) -> None:
     file size limit), before HDF5 meets it: HDF5 cannot report a failed write cleanly, it
     leaves a broken file and crashes on cleanup. Allows for HDF5's own overhead."""
     path = Path(path)
-    need = 2 * nbytes + (1 << 20)
+    need = nbytes + nbytes // 4 + (256 << 10)
     folder = next(p for p in path.parents if p.exists())  # the step may not have made it yet
     free = shutil.disk_usage(folder).free
     if free < need:
@@ -542,7 +542,7 @@ class H5Appender:
         """Write the queued items (under the lock, file closed afterwards)."""
         if not self.buffer:
             return
-        ensure_space(self.path, sum(np.asarray(v).nbytes + 4096 for _, datasets, _ in self.buffer
+        ensure_space(self.path, sum(np.asarray(v).nbytes + 2048 for _, datasets, _ in self.buffer
                                     for v in datasets.values()))
         with locked(self.path), h5py.File(str(self.path), "a") as fd:
             for name, datasets, attrs in self.buffer:

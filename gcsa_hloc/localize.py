@@ -20,10 +20,13 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
+import errno
+import re
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 import pycolmap
@@ -114,6 +117,20 @@ def check_sfm_dir(flag: str, path: Path, inputs: Sequence[Path] = ()) -> None:
                         "(no database.db); it would be replaced as a whole. Give a new folder.")
 
 
+@contextlib.contextmanager
+def colmap_writes(path: Path) -> Iterator[None]:
+    """pycolmap reports a write that the disk refuses as a RuntimeError (SQLite's "disk I/O
+    error"): make it the OSError it is, naming `path`, so that it ends in one line."""
+    try:
+        yield
+    except RuntimeError as err:
+        text = str(err).strip()
+        if not re.search(r"I/O error|disk|write|space", text, re.IGNORECASE):
+            raise
+        raise OSError(errno.EIO, f"COLMAP could not write (is the disk full?): "
+                      f"{text.splitlines()[0] if text else 'RuntimeError'}", str(path)) from err
+
+
 def _write_database(
     path: Path, rec: pycolmap.Reconstruction, keypoints: Mapping[str, tuple[np.ndarray, float]],
     pairs: Sequence[tuple[str, str]], owner: np.ndarray, idx0: np.ndarray, idx1: np.ndarray,
@@ -191,7 +208,7 @@ def triangulate(
     opts.triangulation.ignore_two_view_tracks = False
     for key, value in (options or {}).items():
         setattr(opts, key, value)
-    with atomic_path(sfm_dir) as tmp:
+    with atomic_path(sfm_dir) as tmp, colmap_writes(sfm_dir):
         tmp.mkdir()
         _write_database(tmp / "database.db", rec, keypoints, pair_list, owner, idx0, idx1,
                         inliers)
