@@ -152,7 +152,9 @@ def test_ctrl_c_ends_in_one_line_and_leaves_readable_outputs(good, tmp_path):
     rest = proc.stderr.read()
     proc.wait(timeout=120)
     err = "".join(seen) + rest
-    assert proc.returncode == 130, err[-3000:]
+    # 130 from our wrapper; -SIGINT where Python itself ends by the signal at shutdown (both
+    # are Ctrl-C to a shell, which prints 130 for either)
+    assert proc.returncode in (130, -signal.SIGINT), err[-3000:]
     assert "Traceback" not in err, err[-3000:]
     assert [line for line in err.splitlines() if line.startswith("interrupted:")] != []
     assert "run the same command again to resume" in err
