@@ -15,7 +15,7 @@ from typing import Sequence
 import torch
 from torch import Tensor
 
-from .errors import UnknownNameError, UserError
+from .errors import UnknownNameError, UserError, is_number
 from .geometry import camera_heading, fov_overlap_views
 
 AFFINITIES = ("positional-db", "radio", "radio-db", "heading")
@@ -57,8 +57,7 @@ def check_conf(conf: dict) -> None:
         value = conf.get(key, DEFAULT_CONF[key])
         if value is None and key == "max_dz":
             continue
-        number = isinstance(value, (int, float)) and not isinstance(value, bool)
-        if not (number and math.isfinite(value) and valid(value)):
+        if not (is_number(value) and valid(value)):
             raise UserError(f"Affinity option {key!r} must be {what}, not {value!r}.")
     for key in ("early_out_defect", "mirror_defect"):
         if not isinstance(conf.get(key, False), bool):

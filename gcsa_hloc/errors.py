@@ -12,6 +12,7 @@ import contextlib
 import errno
 import functools
 import logging
+import math
 import sys
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence, TypeVar
@@ -99,6 +100,12 @@ def about(flag: str | None) -> Iterator[None]:
         if flag is None or flag in text:
             raise
         raise type(err)(f"{flag}: {text}") from err
+
+
+def is_number(value: Any, integer: bool = False) -> bool:
+    """Whether a conf value is a finite number (an int if `integer`); a bool is not one."""
+    kinds = int if integer else (int, float)
+    return isinstance(value, kinds) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def positive(flag: str, value: float | int | None, zero: bool = False) -> None:

@@ -368,10 +368,7 @@ def text_lines(path: Path | str) -> Iterator[tuple[int, str]]:
     """(line number, line) of a UTF-8 text file: MissingInputError if it does not exist,
     UserError for a folder, FormatError naming file:line for bytes that are not text."""
     path = Path(path)
-    if not path.exists():
-        raise MissingInputError(f"{path} does not exist.")
-    if not path.is_file():
-        raise UserError(f"{path} is not a file but a folder.")
+    existing_file(None, path)
     lineno = 0
     try:
         with open(path, "r", encoding="utf-8") as fd:
@@ -438,10 +435,7 @@ def read_npz(path: Path | str, what: str = "file") -> dict[str, np.ndarray]:
     """All arrays of an .npz (no pickles): MissingInputError, UserError for a folder, FormatError
     naming the file if it is not a readable .npz (text, truncated, pickled)."""
     path = Path(path)
-    if not path.exists():
-        raise MissingInputError(f"The {what} {path} does not exist.")
-    if not path.is_file():
-        raise UserError(f"The {what} {path} is not a file but a folder.")
+    existing_file(None, path)
     try:
         with open(path, "rb") as fd:
             data = np.load(fd, allow_pickle=False)

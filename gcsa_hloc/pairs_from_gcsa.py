@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 from typing import Iterable, Sequence
 
@@ -24,7 +23,8 @@ from tqdm import tqdm
 
 from . import logger
 from .errors import (
-    UnknownNameError, UserError, command, existing_dir, existing_file, output_file, positive,
+    UnknownNameError, UserError, command, existing_dir, existing_file, is_number, output_file,
+    positive,
 )
 from .io import atomic_paths, list_h5_names, read_global_descriptors, read_model, write_pairs
 from .rerank import RERANKERS, Reranker, get_reranker
@@ -58,11 +58,11 @@ def _check_conf(conf: dict | None) -> dict:
                                f"{sorted(DEFAULT_CONF)}.")
     conf = {**DEFAULT_CONF, **(conf or {})}
     for key in ("batch_size", "chunk_size", "db_chunk_size"):
-        if not isinstance(conf[key], int) or isinstance(conf[key], bool):
+        if not is_number(conf[key], integer=True):
             raise UserError(f"--{key} must be an integer, not {conf[key]!r}.")
         positive(f"--{key}", conf[key])
     depth = conf["frustum_max_depth"]
-    if not (isinstance(depth, (int, float)) and math.isfinite(depth) and depth > 0):
+    if not (is_number(depth) and depth > 0):
         raise UserError(f"--frustum_max_depth must be a finite number > 0, not {depth!r}.")
     return conf
 

@@ -1,13 +1,12 @@
 """The re-ranker interface: one call signature for every method, batched torch."""
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import torch
 from torch import Tensor
 
-from ..errors import UnknownNameError, UserError
+from ..errors import UnknownNameError, UserError, is_number
 
 
 def order_by(scores: Tensor) -> Tensor:
@@ -51,8 +50,7 @@ class Reranker:
         """UserError unless option `key` is a finite number (an int if `integer`) above `low`
         (or equal with `low_included`) and at most `high`."""
         value = self.conf[key]
-        ok = isinstance(value, int if integer else (int, float)) and not isinstance(value, bool)
-        ok = ok and math.isfinite(value) and (value >= low if low_included else value > low)
+        ok = is_number(value, integer) and (value >= low if low_included else value > low)
         if not ok or (high is not None and value > high):
             bound = f"{'>=' if low_included else '>'} {low:g}" + (
                 f" and <= {high:g}" if high is not None else "")
