@@ -6,6 +6,12 @@ query). The visual affinity is computed inside the model. An image lacking the i
 (no pose, no radio measurement, no heading) gets an all-zero row and column: a constant that
 cannot help, and no crash. A scene without any radio (an empty radio vocabulary) thus gets
 all-zero radio affinities.
+
+The reference implementation differs in three ways (spec: gcsa-method.md), kept as switches for
+its checkpoints (`official_conf`): the positional early-out at r and mirrored headings, and an
+image without radio measurement keeps its all-unseen descriptor (every entry DELTA_MAX) in the
+radio formula, which gives it 1 - beta * ||DELTA_MAX - delta_j|| (about 0.33..1) against the
+others instead of a zero row.
 """
 from __future__ import annotations
 
@@ -30,7 +36,19 @@ DEFAULT_CONF = dict(
     radio_beta=2.5e-4,  # s_rad = 1 - beta * ||delta_i - delta_j||
     early_out_defect=False,  # reproduce the reference: 0 beyond `radius` (not 2 * radius)
     mirror_defect=False,  # reproduce the reference's heading mix-up (mirrors about y = x)
+    empty_radio_defect=False,  # reproduce the reference: no radio = all-unseen, not a zero row
 )
+SWITCHES = ("early_out_defect", "mirror_defect", "empty_radio_defect")
+# The conventions the reference implementation trained its checkpoints with: LaMAR's defects;
+# MSLS (the heading affinity) has its own FoV radius, no height cut, and a correct heading.
+OFFICIAL_CONVENTIONS = dict(early_out_defect=True, mirror_defect=True, empty_radio_defect=True)
+OFFICIAL_MSLS = dict(radius=50.0, max_dz=None, early_out_defect=True)
+
+
+def official_conf(names: Sequence[str]) -> dict:
+    """The affinity options of the reference implementation for a checkpoint of these affinities
+    (MSLS if it uses "heading", else LaMAR): what its official checkpoints were trained with."""
+    return dict(OFFICIAL_MSLS if "heading" in names else OFFICIAL_CONVENTIONS)
 
 
 def check_names(names: Sequence[str]) -> None:
@@ -59,7 +77,7 @@ def check_conf(conf: dict) -> None:
             continue
         if not (is_number(value) and valid(value)):
             raise UserError(f"Affinity option {key!r} must be {what}, not {value!r}.")
-    for key in ("early_out_defect", "mirror_defect"):
+    for key in SWITCHES:
         if not isinstance(conf.get(key, False), bool):
             raise UserError(f"Affinity option {key!r} must be true or false, not {conf[key]!r}.")
 
@@ -98,11 +116,14 @@ def positional_db(cam_to_world: Tensor, has_pose: Tensor, conf: dict | None = No
     return out.reshape(B, N, N) + torch.diag_embed(has_pose.to(torch.float32))
 
 
-def radio_affinity(radio: Tensor, has_radio: Tensor, beta: float = 2.5e-4) -> Tensor:
+def radio_affinity(
+    radio: Tensor, has_radio: Tensor, beta: float = 2.5e-4, empty_radio_defect: bool = False
+) -> Tensor:
     """s = 1 - beta * ||delta_i - delta_j|| (B, n, n) of radio descriptors (B, n, V).
 
     Distances in float64 (exact 1 for identical descriptors); rows/columns without radio are 0,
-    and so is everything for an empty vocabulary (V = 0, a scene without radio).
+    and so is everything for an empty vocabulary (V = 0, a scene without radio). With
+    `empty_radio_defect` (the reference) the formula holds everywhere, `has_radio` unused.
     """
     x = radio.to(torch.float64)
     if x.shape[-1]:
@@ -110,6 +131,8 @@ def radio_affinity(radio: Tensor, has_radio: Tensor, beta: float = 2.5e-4) -> Te
     sq = (x * x).sum(-1)
     d2 = sq[:, :, None] + sq[:, None, :] - 2 * x @ x.transpose(1, 2)
     s = 1 - beta * d2.clamp(min=0).sqrt()
+    if empty_radio_defect:
+        return s.to(torch.float32)
     valid = has_radio[:, :, None] & has_radio[:, None, :]
     return torch.where(valid, s, 0.0).to(torch.float32)
 
@@ -171,15 +194,16 @@ def batch_affinities(
         radio = apply_radio_dropout(side.radio[index], radio_dropout, generator)
         radio = drop_query_radio(radio, query_radio_dropout, generator)
         has_radio = (radio < DELTA_MAX).any(-1) if radio.shape[-1] else side.has_radio[index]
+    radio_args = conf["radio_beta"], conf["empty_radio_defect"]
     out = []
     for name in names:
         if name == "positional-db":
             db = index[:, 1:]
             out.append(positional_db(side.cam_to_world[db], side.has_pose[db], conf))
         elif name == "radio":
-            out.append(radio_affinity(radio, has_radio, conf["radio_beta"]))
+            out.append(radio_affinity(radio, has_radio, *radio_args))
         elif name == "radio-db":
-            out.append(radio_affinity(radio[:, 1:], has_radio[:, 1:], conf["radio_beta"]))
+            out.append(radio_affinity(radio[:, 1:], has_radio[:, 1:], *radio_args))
         elif name == "heading":
             out.append(heading_affinity(side.heading[index], side.has_heading[index]))
     return out

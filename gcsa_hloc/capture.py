@@ -740,6 +740,12 @@ class Session:
         """All images of the session, sorted by name."""
         return list(self._records.values())
 
+    def query_ground_truth(self) -> dict[tuple[int, str], np.ndarray]:
+        """Device-to-world ground truth of the queries.txt keys (camera or rig), as LaMAR
+        evaluates them; empty without ground truth."""
+        gt = self.ground_truth
+        return {} if gt is None else {key: gt[key] for key in self.queries if key in gt}
+
     def query_images(self) -> list[ImageRecord]:
         """Images of the queries.txt keys, rigs expanded to their cameras at that timestamp."""
         records = [

@@ -119,6 +119,28 @@ def pose_recall(
     }
 
 
+def expand_rigs(poses: Mapping[tuple[int, str], np.ndarray],
+                rigs: Mapping[str, Mapping[str, np.ndarray]]) -> dict[tuple[int, str], np.ndarray]:
+    """LaMAR's evaluation keys: a (timestamp, rig) pose becomes one (timestamp, camera) pose per
+    camera of the rig in rigs.txt (T_w<-cam = T_w<-rig @ T_rig<-cam), present in the images or
+    not; (timestamp, camera) keys stay as they are."""
+    out = {}
+    for (ts, device), pose in poses.items():
+        for cam, rig_from_cam in rigs.get(device, {device: np.eye(4)}).items():
+            out[(ts, cam)] = np.asarray(pose, np.float64) @ rig_from_cam
+    return out
+
+
+def lamar_pose_errors(
+    estimates: Mapping[tuple[int, str], np.ndarray], gt: Mapping[tuple[int, str], np.ndarray],
+    rigs: Mapping[str, Mapping[str, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation (deg) and centre (m) errors counted as LaMAR counts them: device-to-world poses
+    keyed (timestamp, camera or rig id), both sides' rigs expanded to every camera of rigs.txt,
+    one error per ground-truth camera; a missing estimate is an infinite error."""
+    return pose_errors(expand_rigs(estimates, rigs), expand_rigs(gt, rigs))
+
+
 def ranked_relevance(retrieval: Mapping[str, Sequence[str]], labels: Mapping[str, np.ndarray],
                      num: int) -> tuple[np.ndarray, np.ndarray]:
     """Relevance (Q, num) of each labelled query's ranked list (`{query: [db, ...]}`, e.g. a

@@ -27,8 +27,8 @@ from typing import TYPE_CHECKING, Callable, Iterable, Iterator, Sequence
 import h5py
 import numpy as np
 
-from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, existing_file,
-                     output_file)
+from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, existing_dir,
+                     existing_file, output_file)
 
 if TYPE_CHECKING:
     import pycolmap
@@ -465,6 +465,48 @@ def read_model(path: Path | str, what: str = "Reference model") -> pycolmap.Reco
     except (ValueError, RuntimeError, MemoryError) as err:
         reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise FormatError(f"{what} {path} is not a readable COLMAP model: {reason}") from None
+
+
+def read_model_image_names(path: Path | str, what: str = "Reference model") -> list[str]:
+    """Image names of a COLMAP model folder from its images.bin (or images.txt) alone, as
+    hloc's `pairs_from_retrieval --db_model` reads them: the other files may be absent.
+    User errors name the folder or file."""
+    path = Path(path)
+    existing_dir(what, path)
+    if (path / "images.bin").is_file():
+        return _image_names_bin(path / "images.bin", what)
+    if (path / "images.txt").is_file():
+        lines = [line for _, line in text_lines(path / "images.txt")
+                 if line.strip() and not line.startswith("#")]
+        try:  # two lines per image: "IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME", its points
+            return [line.split(maxsplit=9)[9].strip() for line in lines[::2]]
+        except IndexError:
+            raise FormatError(f"{what}: {path / 'images.txt'} is not a COLMAP images file "
+                              "(lines 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME').") from None
+    raise MissingInputError(f"{what}: {path} holds neither images.bin nor images.txt "
+                            "(a COLMAP model folder).")
+
+
+def _image_names_bin(path: Path, what: str) -> list[str]:
+    """Names in a COLMAP images.bin: per image id (i4), pose (7 f8), camera id (i4), the
+    name (NUL-terminated), the 2D point count (u8) and that many (x f8, y f8, point id i8)."""
+    data = path.read_bytes()
+    names, at = [], 8
+    try:
+        count = int(np.frombuffer(data, "<u8", 1)[0])
+        for _ in range(count):
+            at += 64
+            end = data.index(b"\0", at)
+            names.append(data[at:end].decode())
+            num_points = int(np.frombuffer(data, "<u8", 1, end + 1)[0])
+            at = end + 9 + 24 * num_points
+    except (ValueError, UnicodeDecodeError):
+        raise FormatError(f"{what}: {path} is truncated or not a COLMAP images.bin "
+                          f"(read {len(names)} image names).") from None
+    if at != len(data):
+        raise FormatError(f"{what}: {path} is not a COLMAP images.bin ({len(data) - at} bytes "
+                          f"after its {len(names)} images).")
+    return names
 
 
 def read_image_list(path: Path | str) -> list[str]:

@@ -11,7 +11,9 @@
     `pycolmap.estimate_and_refine_absolute_pose` with RANSAC threshold = multiplier x keypoint
     uncertainty (LaMAR: 3.0 single image, 1.0 rig). Rig queries (HoloLens) go per camera, or
     with `rig=True` as one generalised absolute pose per rig frame. A failed query gets no
-    pose (no fallback to a retrieved image's pose).
+    pose (no fallback to a retrieved image's pose). With `covisibility_clustering` (hloc's),
+    each cluster of retrieved images linked by common 3D points is localized on its own and
+    the pose with the most inliers is kept.
 (c) Poses go to hloc's results format (`name qw qx qy qz tx ty tz`, cam_from_world; the name
     is the full image name, since LaMAR basenames repeat across cameras) and optionally to
     LaMAR's trajectories format (`timestamp, device_id, qw, .., tz`, camera/rig-to-world,
@@ -26,7 +28,7 @@ import re
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Mapping, Sequence
+from typing import Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 import pycolmap
@@ -175,13 +177,15 @@ def triangulate(
     max_error: float = 4.0,
     min_match_score: float | None = None,
     options: dict | None = None,
+    seed: int = 0,
 ) -> pycolmap.Reconstruction:
     """Triangulate the matches of map-map `pairs` with the reference poses fixed.
 
     `reference` holds the posed images (e.g. `capture.reconstruction_from_images`); the result
     (database.db and the model) is written to `sfm_dir` as a whole or not at all. A match is
     an inlier if its Sampson error is below `max_error` x the larger keypoint uncertainty of
-    the pair. `options` override fields of pycolmap.IncrementalPipelineOptions.
+    the pair. `options` override fields of pycolmap.IncrementalPipelineOptions. COLMAP's
+    triangulation RANSAC is seeded with `seed` (its default, -1, draws a new seed every run).
     """
     sfm_dir = Path(sfm_dir)
     check_sfm_dir("sfm_dir", sfm_dir, [pairs, features, matches])
@@ -206,6 +210,7 @@ def triangulate(
                 int(inliers.sum()), len(inliers), len(pair_list))
     opts = pycolmap.IncrementalPipelineOptions()
     opts.triangulation.ignore_two_view_tracks = False
+    opts.random_seed = opts.triangulation.random_seed = seed
     for key, value in (options or {}).items():
         setattr(opts, key, value)
     with atomic_path(sfm_dir) as tmp, colmap_writes(sfm_dir):
@@ -235,19 +240,42 @@ def _to_matrix(rigid: pycolmap.Rigid3d) -> np.ndarray:
     return np.vstack([rigid.matrix(), [0, 0, 0, 1]])
 
 
+def covisibility_clusters(observed: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """Groups of images linked, directly or through others, by a common 3D point (hloc's
+    covisibility clustering): `observed` holds the 3D point ids of each image (-1: none, as
+    `point3D_ids`); a group holds image indices, ascending; the largest group comes first and,
+    at equal size, the one holding the earlier image."""
+    image = np.repeat(np.arange(len(observed)), [len(o) for o in observed])
+    points = np.concatenate([np.zeros(0, np.int64), *observed]).astype(np.int64)
+    image = image[points >= 0]
+    _, point = np.unique(points[points >= 0], return_inverse=True)
+    label = np.arange(len(observed))
+    while True:  # each image takes the smallest label of the images one common point away
+        point_label = np.full(point.max(initial=-1) + 1, len(observed))
+        np.minimum.at(point_label, point, label[image])
+        new = label.copy()
+        np.minimum.at(new, image, point_label[point])
+        if (new == label).all():
+            break
+        label = new
+    heads, sizes = np.unique(label, return_counts=True)  # label: the group's earliest image
+    return [np.flatnonzero(label == h) for h in heads[np.lexsort((heads, -sizes))]]
+
+
 def _correspondences(
-    rec: pycolmap.Reconstruction, model_images: Mapping[str, pycolmap.Image], qnames: list[str],
+    rec: pycolmap.Reconstruction, observed: Mapping[str, np.ndarray], qnames: list[str],
     keypoints: Mapping[str, tuple[np.ndarray, float]], pairs: list[tuple[str, str]],
     matches: Path,
-) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """{query: (2D points (m, 2) in COLMAP pixels, 3D points (m, 3))} from the matches of the
-    (query, map image) pairs; each (query keypoint, 3D point) link is kept once."""
+) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """{query: (2D points (m, 2) in COLMAP pixels, 3D points (m, 3), map image (m,))} from the
+    matches of the (query, map image) pairs; `observed` maps the map images to their 3D point
+    ids, and the map image of a link is its index there. Each (query keypoint, 3D point) link
+    is kept once (the images that share a 3D point are covisible: one cluster)."""
     owner, iq, idb, _ = read_matches_flat(matches, pairs)
-    db_names = sorted({d for _, d in pairs})
-    ids = [point3D_ids(model_images[d]) for d in db_names]
+    ids = list(observed.values())
     sizes = np.array([len(x) for x in ids], np.int64)
     offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-    dindex = {d: i for i, d in enumerate(db_names)}
+    dindex = {d: i for i, d in enumerate(observed)}
     qindex = {q: i for i, q in enumerate(qnames)}
     pair_query = np.array([qindex[q] for q, _ in pairs], np.int64).reshape(-1)
     pair_db = np.array([dindex[d] for _, d in pairs], np.int64).reshape(-1)
@@ -264,16 +292,93 @@ def _correspondences(
     keep = pid >= 0
     order = np.argsort(qidx[keep], kind="stable")
     qk, iqk, pidk = qidx[keep][order], iq[keep][order], pid[keep][order]
+    dbk = pair_db[owner][keep][order]
     bounds = np.searchsorted(qk, np.arange(len(qnames) + 1))
     point_ids = np.array(sorted(rec.points3D), np.int64)
     xyz = np.array([rec.points3D[i].xyz for i in point_ids.tolist()]).reshape(-1, 3)
     corr = {}
     for i, q in enumerate(qnames):
-        links = np.unique(np.stack([iqk[bounds[i]:bounds[i + 1]], pidk[bounds[i]:bounds[i + 1]]],
-                                   1), axis=0)
+        span = slice(bounds[i], bounds[i + 1])
+        links, first = np.unique(np.stack([iqk[span], pidk[span]], 1), axis=0,
+                                 return_index=True)
         corr[q] = (keypoints[q][0][links[:, 0]] + 0.5,
-                   xyz[np.searchsorted(point_ids, links[:, 1])])
+                   xyz[np.searchsorted(point_ids, links[:, 1])], dbk[span][first])
     return corr
+
+
+def _map_groups(observed: Sequence[np.ndarray], retrieved: Sequence[Sequence[int]],
+                clustering: bool, by_rank: bool = False) -> list[np.ndarray]:
+    """The sets of map images (indices into `observed`) to localize a query against, from its
+    cameras' ranked lists `retrieved` (one list for a single image): all of them together, or
+    each covisibility cluster on its own, largest first, or `by_rank`: for rank r = 1, 2, ...
+    the clusters holding the rank-r image of some camera, together (each set once)."""
+    depth = max(map(len, retrieved), default=0)
+    levels = [[ids[r] for ids in retrieved if r < len(ids)] for r in range(depth)]
+    ranked = np.array(list(dict.fromkeys(d for level in levels for d in level)), np.int64)
+    if not clustering:
+        return [ranked]
+    clusters = covisibility_clusters([observed[i] for i in ranked])
+    if not by_rank:
+        return [ranked[c] for c in clusters]
+    cluster_of = {int(ranked[i]): c for c, members in enumerate(clusters) for i in members}
+    chosen = dict.fromkeys(tuple(sorted({cluster_of[d] for d in level})) for level in levels)
+    return [ranked[np.concatenate([clusters[c] for c in ids])] for ids in chosen]
+
+
+def _in_group(links: tuple[np.ndarray, np.ndarray, np.ndarray], group: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """The 2D and 3D points of the links that come from the map images of `group`."""
+    keep = np.isin(links[2], group)
+    return links[0][keep], links[1][keep]
+
+
+def _absolute_pose(p2d: np.ndarray, p3d: np.ndarray, camera: pycolmap.Camera, max_error: float,
+                   seed: int) -> dict | None:
+    """Camera pose (cam_to_world, num_inliers, num_matches) from 2D-3D matches, or None."""
+    if len(p2d) < 4:
+        return None
+    est, ref = _pose_options(max_error, seed)
+    ret = pycolmap.estimate_and_refine_absolute_pose(p2d, p3d, camera, est, ref)
+    if ret is None:
+        return None
+    return {"cam_to_world": invert_pose(_to_matrix(ret["cam_from_world"])),
+            "num_inliers": int(ret["num_inliers"]), "num_matches": len(p2d)}
+
+
+def _rig_pose(links: Sequence[tuple[np.ndarray, np.ndarray]], members: Sequence[Query],
+              max_error: float, seed: int) -> dict | None:
+    """Rig pose (rig_to_world, num_inliers, num_matches) of a rig frame from the 2D-3D matches
+    of each of its cameras (generalised absolute pose), or None."""
+    p2d = np.concatenate([p for p, _ in links])
+    if len(p2d) < 4:
+        return None
+    p3d = np.concatenate([x for _, x in links])
+    cam_idx = np.concatenate([np.full(len(p), i) for i, (p, _) in enumerate(links)])
+    ransac = pycolmap.RANSACOptions(max_error=max_error)
+    ransac.random_seed = seed
+    ret = pycolmap.estimate_and_refine_generalized_absolute_pose(
+        p2d, p3d, cam_idx.tolist(),
+        [pycolmap.Rigid3d(invert_pose(m.rig_from_cam)[:3, :4]) for m in members],
+        [m.camera for m in members], ransac, pycolmap.AbsolutePoseRefinementOptions())
+    if ret is None:
+        return None
+    return {"rig_to_world": invert_pose(_to_matrix(ret["rig_from_world"])),
+            "num_inliers": int(ret["num_inliers"]), "num_matches": len(p2d)}
+
+
+def _best_pose(groups: Sequence[np.ndarray], estimate: Callable[[np.ndarray], dict | None],
+               first: bool = False) -> tuple[int, dict] | None:
+    """(group index, pose) of the pose with the most inliers over the groups of map images,
+    the earlier group at a tie, or with `first` of the first group that gives a pose; None if
+    no group gives a pose."""
+    best = None
+    for i, group in enumerate(groups):
+        ret = estimate(group)
+        if ret is not None and (best is None or ret["num_inliers"] > best[1]["num_inliers"]):
+            best = (i, ret)
+            if first:
+                break
+    return best
 
 
 def localize(
@@ -285,6 +390,8 @@ def localize(
     multiplier: float | None = None,
     rig: bool = False,
     seed: int = 0,
+    covisibility_clustering: bool = False,
+    cluster_by_rank: bool = False,
 ) -> dict[str, dict]:
     """Poses of the queries: {name: {cam_to_world (4, 4), num_inliers, num_matches}}.
 
@@ -295,7 +402,15 @@ def localize(
     rig frame (same device_id and timestamp) are localized together (generalised absolute
     pose) and every camera of the frame gets the rig pose composed with its calibration;
     other queries go one by one. RANSAC threshold: `multiplier` (default 3.0 single, 1.0 rig)
-    x the query keypoints' uncertainty.
+    x the query keypoints' uncertainty. With `covisibility_clustering` (hloc's), the retrieved
+    images of a query (of a rig frame: of all its cameras) are split into covisibility
+    clusters, each is localized on its own and the pose with the most inliers is kept, so
+    that a look-alike place among the retrieved images cannot lend its support to a pose; the
+    results then also say which cluster won (`cluster`, 0 = largest) of `num_clusters`.
+    With `cluster_by_rank` the clusters are tried in the order of their best-ranked retrieved
+    image and the first that gives a pose is kept: the re-ranker's rank 1 picks the place, the
+    other retrieved images of that place add their support (top k then does not settle in a
+    larger look-alike place that top 1 avoided).
     """
     by_name = {q.name: q for q in queries}
     unknown = sorted(set(retrieval) - set(by_name))
@@ -317,8 +432,15 @@ def localize(
         logger.warning("%d retrieved image(s) are not in the model and were dropped, e.g. %s.",
                        len(dropped), dropped[:3])
     keypoints = read_keypoints(features, qnames)
-    corr = _correspondences(reconstruction, model_images, qnames, keypoints, pairs, matches)
+    observed = {d: point3D_ids(model_images[d]) for d in sorted({d for _, d in pairs})}
+    corr = _correspondences(reconstruction, observed, qnames, keypoints, pairs, matches)
+    dindex = {d: i for i, d in enumerate(observed)}
+    retrieved: dict[str, list[int]] = defaultdict(list)
+    for q, d in pairs:
+        retrieved[q].append(dindex[d])
+    observed_list = list(observed.values())
     results: dict[str, dict] = {}
+    won: dict[str, tuple[int, int]] = {}  # name: (winning cluster, number of clusters)
     frames: dict[tuple, list[Query]] = defaultdict(list)
     singles = []
     for q in qnames:
@@ -327,13 +449,14 @@ def localize(
         else:
             singles.append(q)
     for q in tqdm(singles, desc="localize", smoothing=0.1, disable=not singles):
-        p2d, p3d = corr[q]
-        est, ref = _pose_options((multiplier or MULTIPLIER_SINGLE) * keypoints[q][1], seed)
-        ret = pycolmap.estimate_and_refine_absolute_pose(p2d, p3d, by_name[q].camera, est,
-                                                         ref) if len(p2d) >= 4 else None
-        if ret is not None:
-            results[q] = {"cam_to_world": invert_pose(_to_matrix(ret["cam_from_world"])),
-                          "num_inliers": int(ret["num_inliers"]), "num_matches": len(p2d)}
+        groups = _map_groups(observed_list, [retrieved[q]], covisibility_clustering,
+                             cluster_by_rank)
+        error = (multiplier or MULTIPLIER_SINGLE) * keypoints[q][1]
+        best = _best_pose(groups, lambda g: _absolute_pose(*_in_group(corr[q], g),
+                                                           by_name[q].camera, error, seed),
+                          cluster_by_rank)
+        if best is not None:
+            results[q], won[q] = best[1], (best[0], len(groups))
     # every camera of a rig frame gets the rig pose, also those not retrieved / not matched
     members_of: dict[tuple, list[Query]] = defaultdict(list)
     for q in queries:
@@ -341,24 +464,27 @@ def localize(
             members_of[(q.device_id, q.timestamp)].append(q)
     for key, members in tqdm(frames.items(), desc="localize rigs", smoothing=0.1,
                              disable=not frames):
-        p2d = np.concatenate([corr[m.name][0] for m in members])
-        p3d = np.concatenate([corr[m.name][1] for m in members])
-        cam_idx = np.concatenate([np.full(len(corr[m.name][0]), i) for i, m in enumerate(members)])
-        noise = max(keypoints[m.name][1] for m in members)
-        ransac = pycolmap.RANSACOptions(max_error=(multiplier or MULTIPLIER_RIG) * noise)
-        ransac.random_seed = seed
-        ret = None
-        if len(p2d) >= 4:
-            ret = pycolmap.estimate_and_refine_generalized_absolute_pose(
-                p2d, p3d, cam_idx.tolist(),
-                [pycolmap.Rigid3d(invert_pose(m.rig_from_cam)[:3, :4]) for m in members],
-                [m.camera for m in members], ransac, pycolmap.AbsolutePoseRefinementOptions())
-        if ret is None:
+        groups = _map_groups(observed_list, [retrieved[m.name] for m in members],
+                             covisibility_clustering, cluster_by_rank)
+        error = (multiplier or MULTIPLIER_RIG) * max(keypoints[m.name][1] for m in members)
+        best = _best_pose(groups, lambda g: _rig_pose([_in_group(corr[m.name], g)
+                                                       for m in members], members, error, seed),
+                          cluster_by_rank)
+        if best is None:
             continue
-        rig_to_world = invert_pose(_to_matrix(ret["rig_from_world"]))
         for q in members_of[key]:
-            results[q.name] = {"cam_to_world": rig_to_world @ q.rig_from_cam,
-                               "num_inliers": int(ret["num_inliers"]), "num_matches": len(p2d)}
+            results[q.name] = {"cam_to_world": best[1]["rig_to_world"] @ q.rig_from_cam,
+                               "num_inliers": best[1]["num_inliers"],
+                               "num_matches": best[1]["num_matches"]}
+            won[q.name] = (best[0], len(groups))
+    if covisibility_clustering:
+        for name, (cluster, num_clusters) in won.items():
+            results[name].update(cluster=cluster, num_clusters=num_clusters)
+        logger.info("Covisibility clustering: %.1f clusters per localized query image, %d of "
+                    "%d took their pose from a cluster other than the %s.",
+                    np.mean([n for _, n in won.values()]) if won else 0.0,
+                    sum(c > 0 for c, _ in won.values()), len(won),
+                    "best-ranked" if cluster_by_rank else "largest")
     return results
 
 
@@ -454,12 +580,15 @@ def main(
     rig: bool = False,
     lamar_output: Path | None = None,
     seed: int = 0,
+    covisibility_clustering: bool = False,
+    cluster_by_rank: bool = False,
 ) -> Path:
     """Localize the queries against a triangulated model and write hloc results (+ LaMAR).
 
     `queries` is an hloc query list with intrinsics or `Query` objects (e.g.
     `queries_from_capture`); `retrieval` an hloc pairs file (query, map image). Inputs are
-    read and checked before any pose is estimated.
+    read and checked before any pose is estimated. `covisibility_clustering`, `cluster_by_rank`:
+    see `localize`.
     """
     positive("ransac_multiplier", ransac_multiplier)
     for flag, path in (("retrieval", retrieval), ("features", features), ("matches", matches)):
@@ -476,7 +605,8 @@ def main(
         raise UserError("LaMAR poses (lamar_output) need the queries of a LaMAR scene, not a "
                         "query list.")
     retrieval_dict = pairs_to_retrieval(read_pairs(retrieval))
-    res = localize(rec, queries, retrieval_dict, features, matches, ransac_multiplier, rig, seed)
+    res = localize(rec, queries, retrieval_dict, features, matches, ransac_multiplier, rig, seed,
+                   covisibility_clustering, cluster_by_rank)
     lamar = None if lamar_output is None else lamar_poses(res, queries)
     write_results(results, res)
     if lamar is not None:
@@ -509,6 +639,12 @@ def parser() -> argparse.ArgumentParser:
     loc.add_argument("--lamar_output", type=Path)
     loc.add_argument("--ransac_multiplier", type=float)
     loc.add_argument("--rig", action="store_true", help="generalised absolute pose per rig")
+    loc.add_argument("--covisibility_clustering", action="store_true",
+                     help="localize each covisibility cluster of the retrieved images on its "
+                     "own and keep the pose with the most inliers (hloc's)")
+    loc.add_argument("--cluster_by_rank", action="store_true",
+                     help="with --covisibility_clustering: keep the pose of the first cluster, "
+                     "by the rank of its best retrieved image, that gives one")
     return parser
 
 
@@ -554,7 +690,9 @@ def cli(argv: Sequence[str] | None = None) -> Path | pycolmap.Reconstruction:
     else:
         queries = args.queries
     return main(args.reference_sfm, queries, args.retrieval, args.features, args.matches,
-                args.results, args.ransac_multiplier, args.rig, args.lamar_output)
+                args.results, args.ransac_multiplier, args.rig, args.lamar_output,
+                covisibility_clustering=args.covisibility_clustering,
+                cluster_by_rank=args.cluster_by_rank)
 
 
 if __name__ == "__main__":

@@ -19,8 +19,10 @@ the identity and the affinities are cosine similarities of the raw descriptors) 
 information (`aff_dim == 0`): see `GCSA.csa`.
 
 The checkpoint layout is the one of the reference implementation (ghanning/GCSA), so its
-checkpoints load here: a dict with the constructor arguments, "affinity" (names in order) and
-"model" (the state dict), plus any extra entries.
+checkpoints (stage 1 and 2) load here: a dict with the constructor arguments, "affinity" (names
+in order) and "model" (the state dict), plus any extra entries. Ours always add "affinity_conf"
+(the affinity options trained with, possibly {}); a checkpoint without it is an official one,
+whose affinities follow the reference's conventions (`is_official`, `affinity.official_conf`).
 """
 from __future__ import annotations
 
@@ -89,8 +91,10 @@ class GCSA(nn.Module):
             nn.Identity() if input_dim == proj_dim else nn.Linear(input_dim, proj_dim)
         )
         aff_in = L + 1 + aff_dim
+        # Wbar is unused without layers (stage 1): not built, as in the reference checkpoints
         self.affinity_proj = (
-            nn.Identity() if aff_in == output_dim else nn.Linear(aff_in, output_dim)
+            nn.Identity() if aff_in == output_dim or num_layers == 0
+            else nn.Linear(aff_in, output_dim)
         )
         self.layers = nn.ModuleList(
             [AttentionalLayer(output_dim, num_heads, attn_dropout_p) for _ in range(num_layers)]
@@ -176,11 +180,16 @@ class GCSA(nn.Module):
         return torch.cat([order, tail], dim=1)
 
 
-def save_checkpoint(path: Path | str, model: GCSA, affinity: Sequence[str], **extra: Any) -> Path:
-    """Save `model` in the reference layout (constructor args, "affinity", "model") + `extra`."""
+def save_checkpoint(
+    path: Path | str, model: GCSA, affinity: Sequence[str], affinity_conf: dict | None = None,
+    **extra: Any,
+) -> Path:
+    """Save `model` in the reference layout (constructor args, "affinity", "model") + `extra`,
+    and its `affinity_conf` ({} if None): the entry that tells ours from official checkpoints."""
     model = getattr(model, "module", model)  # unwrap DistributedDataParallel
     ckpt = dict(model.conf)
     ckpt["affinity"] = list(affinity)
+    ckpt["affinity_conf"] = dict(affinity_conf or {})
     ckpt["model"] = {k: v.detach().cpu() for k, v in model.state_dict().items()}
     clash = set(extra) & set(ckpt)
     if clash:
@@ -192,6 +201,12 @@ def save_checkpoint(path: Path | str, model: GCSA, affinity: Sequence[str], **ex
     with atomic_path(path) as tmp:
         tmp.write_bytes(buffer.getbuffer())
     return path
+
+
+def is_official(ckpt: dict[str, Any]) -> bool:
+    """Whether a checkpoint dict comes from the reference implementation: ours always hold
+    "affinity_conf" (`save_checkpoint`), the reference's never do."""
+    return "affinity_conf" not in ckpt
 
 
 def _first_line(err: BaseException) -> str:
@@ -240,6 +255,20 @@ def read_checkpoint(
     return ckpt
 
 
+def _state_dict_mismatch(model: nn.Module, state: Any) -> str:
+    """The missing, unexpected and misshapen keys of `state` for `model` ('' if none)."""
+    if not isinstance(state, dict):
+        return f"its state dict is a {type(state).__name__}, not a dict"
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    shapes = [f"{k} {tuple(getattr(state[k], 'shape', ()))} instead of {tuple(v.shape)}"
+              for k, v in expected.items()
+              if k in state and getattr(state[k], "shape", None) != v.shape]
+    found = (("missing keys", missing), ("unexpected keys", unexpected), ("wrong shapes", shapes))
+    return "; ".join(f"{what} {keys}" for what, keys in found if keys)
+
+
 def load_checkpoint(
     path: Path | str, map_location: Any = "cpu", trusted: bool = False
 ) -> tuple[GCSA, dict[str, Any]]:
@@ -247,6 +276,9 @@ def load_checkpoint(
     ckpt = read_checkpoint(path, map_location, trusted)
     try:
         model = GCSA(**{k: ckpt[k] for k in CONSTRUCTOR_ARGS})
+        mismatch = _state_dict_mismatch(model, ckpt["model"])
+        if mismatch:
+            raise ValueError(mismatch)
         model.load_state_dict(ckpt["model"])
     except (RuntimeError, ValueError, TypeError) as err:
         raise FormatError(

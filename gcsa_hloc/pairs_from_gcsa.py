@@ -26,7 +26,8 @@ from .errors import (
     UnknownNameError, UserError, command, existing_dir, existing_file, is_number, output_file,
     positive,
 )
-from .io import atomic_paths, list_h5_names, read_global_descriptors, read_model, write_pairs
+from .io import (atomic_paths, list_h5_names, read_global_descriptors, read_model_image_names,
+                 write_pairs)
 from .rerank import RERANKERS, Reranker, get_reranker
 from .retrieval import (
     check_descriptors, combine_masks, drop_pairs, frustum_mask, parse_names, pose_frustums,
@@ -111,7 +112,7 @@ def _db_names(db_model, db_prefix, db_list, db_paths: list[Path], listed: dict[P
     """Database names: all images of a COLMAP model, else hloc's parse_names over the files."""
     available = [n for p in db_paths for n in _listed(p, listed)]
     if db_model is not None:
-        names = [image.name for image in read_model(db_model, "--db_model").images.values()]
+        names = read_model_image_names(db_model, "--db_model")
         _check_names(names, db_paths, listed, "--db_model")
         return names
     names = parse_names(db_prefix, db_list, list(dict.fromkeys(available)), "db")

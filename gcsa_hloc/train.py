@@ -353,6 +353,15 @@ def training_rows(train: Split, K: int) -> Tensor:
     return torch.nonzero(has_pos)[:, 0].cpu()
 
 
+def _path_within(path: Path | None, root: Path) -> str | None:
+    """`path` relative to `root` if it lies inside (a checkpoint names its own stage 1 so
+    that a moved or re-made outputs folder stores the same bytes), else as given."""
+    if path is None:
+        return None
+    path = Path(path)
+    return str(path.relative_to(root)) if path.is_relative_to(root) else str(path)
+
+
 def run_stage(
     name: str,
     objective: Objective,
@@ -573,7 +582,8 @@ def main(
         best = run_stage(
             "stage2", Objective(model, conf["num_bins"], conf["self_positive"]), table,
             train_split, val_split, conf, stage2, d, output / "stage2",
-            dict(extra, train_conf=conf, stage1=str(stage1_checkpoint)), overwrite, resume,
+            dict(extra, train_conf=conf, stage1=_path_within(stage1_checkpoint, output)),
+            overwrite, resume,
         )
     if d.rank == 0:
         _copy(best, final)

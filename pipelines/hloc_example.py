@@ -8,7 +8,7 @@ The only change from the hloc original is the localization pair generation
 (`pairs_from_retrieval.main(...)` -> `pairs_from_gcsa.main(..., reranker="gcsa", ...)`), plus
 training GCSA on the reference model first (`pipelines.train_from_sfm`). When `hloc` is
 importable its own `extract_features`, `match_features`, `triangulation`, `localize_sfm` and
-`pairs_from_retrieval` run; otherwise ours, with the same signatures. Global descriptors are
+`pairs_from_retrieval` run; otherwise ours, with the same signatures (`gcsa_hloc.hloc_compat`). Global descriptors are
 our offline VLAD (hloc's NetVLAD would download weights). Outputs are cached as hloc does:
 features and matches skip what is stored, the triangulated model is built once.
 
@@ -22,7 +22,6 @@ and, for the recall table, `queries/queries_gt.txt` (hloc results format).
 from __future__ import annotations
 
 import argparse
-from functools import partial
 from pathlib import Path
 from typing import Sequence
 
@@ -31,26 +30,12 @@ from gcsa_hloc import (features, global_features, localize, logger, matching, pa
 from gcsa_hloc.errors import (MissingInputError, UserError, about, command, existing_dir,
                               existing_file, output_dir, positive)
 from gcsa_hloc.evaluate import POSE_THRESHOLDS, pose_errors, pose_recall
+from gcsa_hloc.hloc_compat import (extract_features, localize_sfm, match_features,
+                                   pairs_from_retrieval, triangulation)
 from gcsa_hloc.hloc_export import QUERY_GT, QUERY_LIST, REFERENCE
 from gcsa_hloc.io import read_image_list, read_model, write_top_pairs
 from gcsa_hloc.model import read_checkpoint
 from pipelines import train_from_sfm
-
-try:
-    from hloc import (extract_features, localize_sfm, match_features, pairs_from_retrieval,
-                      triangulation)
-
-    HLOC = True
-    extract, match, localize_main = extract_features.main, match_features.main, localize_sfm.main
-    # pycolmap 4: hloc's default verification leaves the two-view config UNDEFINED -> 0 points
-    triangulate = partial(triangulation.main, estimate_two_view_geometries=True)
-    local_confs, matcher_confs = extract_features.confs, match_features.confs
-except ImportError:
-    HLOC = False
-    extract, match, localize_main = features.main, matching.main, localize.main
-    triangulate = localize.triangulate
-    local_confs, matcher_confs = features.confs, matching.confs
-
 
 def estimates_by_name(results: Path, names: Sequence[str]) -> dict:
     """{query name: cam_to_world} of a results file; hloc's localize_sfm writes basenames (or
@@ -89,8 +74,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--reranker", nargs="+", default=["gcsa"], choices=["none", "gcsa"])
     parser.add_argument("--checkpoint", type=Path, help="GCSA checkpoint (skips training)")
     parser.add_argument("--local_features", default=features.DEFAULT_CONF,
-                        choices=sorted(local_confs))
-    parser.add_argument("--matcher", default=matching.DEFAULT_CONF, choices=sorted(matcher_confs))
+                        choices=sorted(extract_features.confs))
+    parser.add_argument("--matcher", default=matching.DEFAULT_CONF, choices=sorted(match_features.confs))
     parser.add_argument("--label_matcher",
                         help="matcher of the GCSA labels (default: LightGlue on CUDA, else mnn)")
     parser.add_argument("--train_conf", choices=sorted(train.CONFS),
@@ -148,13 +133,14 @@ def run(args: argparse.Namespace) -> dict:
     queries = dataset / QUERY_LIST
     outputs.mkdir(parents=True, exist_ok=True)
     localize.quiet_colmap()
-    feature_conf = local_confs[args.local_features]
-    matcher_conf = matcher_confs[args.matcher]
+    feature_conf = extract_features.confs[args.local_features]
+    matcher_conf = match_features.confs[args.matcher]
     num_loc = sorted(set(args.num_loc))
     sfm_pairs = outputs / f"pairs-db-retrieval{args.num_map_pairs}.txt"
     reference_sfm = outputs / f"sfm_{args.local_features}+{args.matcher}"
 
-    feature_path = extract(feature_conf, images, outputs, image_list=db_names + query_names)
+    feature_path = extract_features.main(feature_conf, images, outputs,
+                                         image_list=db_names + query_names)
     global_descriptors = global_features.main(
         global_features.DEFAULT_CONF, feature_path, outputs, image_list=db_names + query_names,
         fit_list=db_names)
@@ -165,16 +151,16 @@ def run(args: argparse.Namespace) -> dict:
     pairs_from_gcsa.main(global_descriptors, sfm_pairs, args.num_map_pairs, query_list=db_names,
                          db_list=db_names, reranker="none", side_info=side,
                          conf={"frustum_filter": True})
-    sfm_matches = match(matcher_conf, sfm_pairs, feature_conf["output"], outputs)
+    sfm_matches = match_features.main(matcher_conf, sfm_pairs, feature_conf["output"], outputs)
     if not (reference_sfm / "points3D.bin").exists():
-        triangulate(reference_sfm, reference, images, sfm_pairs, feature_path, sfm_matches)
+        triangulation.main(reference_sfm, reference, images, sfm_pairs, feature_path, sfm_matches)
 
     print(f"{'re-ranker':<14}{'session':<22}{'#q':>4}" + "".join(
         f"{f'({d:g}°, {m:g}m)':>14}" for d, m in POSE_THRESHOLDS))
     report: dict = {}
     for reranker in args.reranker:
         loc_pairs = outputs / f"pairs-query-{reranker}{max(num_loc)}.txt"
-        if reranker == "none" and HLOC:  # the hloc original
+        if reranker == "none":  # the hloc original
             pairs_from_retrieval.main(global_descriptors, loc_pairs, max(num_loc),
                                       query_prefix="query", db_model=reference_sfm)
         else:
@@ -189,10 +175,11 @@ def run(args: argparse.Namespace) -> dict:
                                  query_prefix="query", db_model=reference_sfm,
                                  reranker=reranker, num_candidates=args.num_candidates,
                                  checkpoint=checkpoint, side_info=side)
-        loc_matches = match(matcher_conf, loc_pairs, feature_conf["output"], outputs)
+        loc_matches = match_features.main(matcher_conf, loc_pairs, feature_conf["output"],
+                                          outputs)
         for k, pairs_k in write_top_pairs(loc_pairs, num_loc).items():
             results = outputs / f"results-{reranker}{k}.txt"
-            localize_main(reference_sfm, queries, pairs_k, feature_path, loc_matches, results)
+            localize_sfm.main(reference_sfm, queries, pairs_k, feature_path, loc_matches, results)
             if gt is not None:
                 report.setdefault(reranker, {})[k] = recall_table(results, gt, f"{reranker} top{k}")
     logger.info("Results in %s.", outputs)

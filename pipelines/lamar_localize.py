@@ -25,6 +25,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterator, Sequence
 
+import numpy as np
+
 from gcsa_hloc import (
     features,
     global_features,
@@ -38,8 +40,9 @@ from gcsa_hloc import (
     train,
     visualization,
 )
-from gcsa_hloc.capture import Capture, ImageRecord, reconstruction_from_images
-from gcsa_hloc.evaluate import load_labels, pose_errors, pose_recall, ranked_relevance, retrieval_metrics
+from gcsa_hloc.capture import Capture, ImageRecord, read_trajectories, reconstruction_from_images
+from gcsa_hloc.evaluate import (lamar_pose_errors, load_labels, pose_errors, pose_recall,
+                                ranked_relevance, retrieval_metrics)
 from gcsa_hloc.errors import (UnknownNameError, UserError, about, command, existing_dir,
                               existing_file, output_dir, output_file, positive)
 from gcsa_hloc.io import FormatError, pairs_to_retrieval, read_pairs, write_top_pairs
@@ -52,6 +55,7 @@ if TYPE_CHECKING:  # importing pycolmap before numpy breaks Pillow's PNG writer 
     import pycolmap
 
 SELECT_FRACTION = 0.15  # map training queries held out for model selection
+CLUSTERING = ("off", "inliers", "rank")  # --covisibility_clustering
 
 
 class Timer:
@@ -138,6 +142,14 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         help="subsample the map images used as training queries")
     parser.add_argument("--per_camera", action="store_true",
                         help="localize rig (HoloLens) queries camera by camera instead of as rigs (LaMAR)")
+    parser.add_argument("--covisibility_clustering", default="rank", choices=CLUSTERING,
+                        help="top-k localization: all retrieved images together (off), each "
+                             "covisibility cluster on its own keeping the pose with the most "
+                             "inliers (inliers: hloc's localize_sfm), or the first cluster by "
+                             "the rank of its best image that gives a pose (rank)")
+    parser.add_argument("--recall_per_image", action="store_true",
+                        help="count pose recall per query image present, not as LaMAR does "
+                             "(rig poses expanded to every camera of rigs.txt)")
     parser.add_argument("--oracle", action="store_true",
                         help="also localize with pairs from the true poses (checks localization)")
     parser.add_argument("--json", type=Path, help="results JSON (default: in the outputs folder)")
@@ -256,13 +268,13 @@ def build_map(run: Run, feats: Step, glob: Step, side: Step) -> tuple[Step, Step
                                  conf={"frustum_filter": True})
         pairs.finish()
     matches = match(run, feats, run.args.matcher, pairs / "pairs.txt", "map matching")
-    sfm = run.steps.step("sfm", "triangulation", {"max_error": 4.0}, pairs=pairs, matches=matches,
-                         map=map_id)
+    sfm = run.steps.step("sfm", "triangulation", {"max_error": 4.0, "seed": run.args.seed},
+                         pairs=pairs, matches=matches, map=map_id)
     if not sfm.done:
         with run.timer("triangulation"):
             localize.triangulate(sfm / "model", reconstruction_from_images(run.map_images),
                                  run.image_dir, pairs / "pairs.txt", feats / "features.h5",
-                                 matches / "matches.h5")
+                                 matches / "matches.h5", seed=run.args.seed)
         sfm.finish()
     return matches, sfm
 
@@ -349,43 +361,72 @@ def localize_queries(run: Run, ranking: Step, k: int, feats: Step, matches: Step
                      ) -> Step:
     """Poses of the queries from their top-k pairs: hloc results and LaMAR poses files."""
     rig = not run.args.per_camera
-    step = run.steps.step("localization", f"{ranking.label}-top{k}", {"k": k, "rig": rig},
+    clustering = run.args.covisibility_clustering
+    step = run.steps.step("localization", f"{ranking.label}-top{k}",
+                          {"k": k, "rig": rig, "seed": run.args.seed,
+                           "covisibility_clustering": clustering},
                           pairs=ranking, matches=matches, sfm=sfm, features=feats,
                           queries=run.sessions(list(run.queries)))
     if not step.done:
         with run.timer("localization"):
             pairs = pairs_to_retrieval(read_pairs(ranking / f"pairs-top{k}.txt"))
             res = localize.localize(reconstruction, loc_queries, pairs, feats / "features.h5",
-                                    matches / "matches.h5", rig=rig)
+                                    matches / "matches.h5", rig=rig, seed=run.args.seed,
+                                    covisibility_clustering=clustering != "off",
+                                    cluster_by_rank=clustering == "rank")
             localize.write_results(step / "results.txt", res)
             localize.write_session_poses(step / f"poses_{run.scene.name}", res, loc_queries)
     return step.finish()
 
 
+def pose_errors_of(run: Run, step: Step, sid: str) -> tuple[Any, Any]:
+    """Errors of a localization step's poses of one query session: counted as LaMAR counts them
+    (its poses file, rigs expanded to every camera of rigs.txt), or per query image present
+    with `--recall_per_image`."""
+    if run.args.recall_per_image:
+        gt = {r.name: r.cam_to_world for r in run.queries[sid]}
+        return pose_errors(localize.read_results(step / "results.txt"), gt)
+    session = run.capture.session(sid)
+    poses = read_trajectories(step / f"poses_{run.scene.name}_{sid}.txt")
+    estimates = {key: poses[key] for key in poses.keys()}
+    return lamar_pose_errors(estimates, session.query_ground_truth(), session.rigs)
+
+
+def retrieval_per_device(run: Run, pairs: Path, labels: dict) -> dict[str, dict]:
+    """mAP@10 and Recall@10 of a ranking by the query_val labels, per device and pooled."""
+    retrieval = pairs_to_retrieval(read_pairs(pairs))
+    rel, num_pos = ranked_relevance(retrieval, labels, run.args.num_candidates)
+    devices = np.array([device_of(str(q).split("/", 1)[0]) for q in labels["query_names"]])
+    out = {}
+    for device in [*sorted(set(devices.tolist())), "all"]:
+        rows = devices == device if device != "all" else np.ones(len(devices), bool)
+        metrics = retrieval_metrics(rel[rows], num_pos[rows])
+        out[device] = {"num_queries": metrics["num_queries"], "map@10": 100 * metrics["mAP@10"],
+                       "recall@10": 100 * metrics["Recall@10"]}
+    return out
+
+
 def evaluate(run: Run, rankings: dict[str, Step], localized: dict[tuple[str, int], Step],
              labels: dict | None) -> tuple[dict, dict]:
-    """Pose recall per device and top-k, retrieval metrics per re-ranker; and the errors."""
-    results: dict[str, Any] = {"scene": str(run.scene), "rerankers": {}}
+    """Pose recall per device and top-k, retrieval metrics per re-ranker and device; and the
+    errors."""
+    counting = "per query image" if run.args.recall_per_image else "lamar"
+    results: dict[str, Any] = {"scene": str(run.scene), "pose_counting": counting,
+                               "rerankers": {}}
     errors: dict[str, dict] = {}
     for (name, k), step in localized.items():
-        estimates = localize.read_results(step / "results.txt")
         entry = results["rerankers"].setdefault(name, {"localization": {}, "retrieval": None})
         entry.setdefault("poses", {})[f"top{k}"] = step.identity
         for sid in run.evaluated:
             device = device_of(sid)
-            gt = {r.name: r.cam_to_world for r in run.queries[sid]}
-            rot, trans = pose_errors(estimates, gt)
+            rot, trans = pose_errors_of(run, step, sid)
             recall = pose_recall(rot, trans)
-            loc = entry["localization"].setdefault(device, {"num_queries": len(gt)})
+            loc = entry["localization"].setdefault(device, {"num_queries": len(rot)})
             loc[f"top{k}"] = {th: 100 * recall[f"({deg:g}deg, {m:g}m)"]
                               for th, (deg, m) in report.THRESHOLDS.items()}
             errors.setdefault(name, {}).setdefault(device, {})[f"top{k}"] = (rot, trans)
         if labels is not None and name != "oracle" and entry["retrieval"] is None:
-            retrieval = pairs_to_retrieval(read_pairs(rankings[name] / "pairs.txt"))
-            rel, num_pos = ranked_relevance(retrieval, labels, run.args.num_candidates)
-            metrics = retrieval_metrics(rel, num_pos)
-            entry["retrieval"] = {"map@10": 100 * metrics["mAP@10"],
-                                  "recall@10": 100 * metrics["Recall@10"]}
+            entry["retrieval"] = retrieval_per_device(run, rankings[name] / "pairs.txt", labels)
     return results, errors
 
 

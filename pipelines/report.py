@@ -11,8 +11,16 @@ from gcsa_hloc.io import atomic_path
 THRESHOLDS = {"1deg_10cm": (1.0, 0.1), "5deg_1m": (5.0, 1.0)}
 
 
+COUNTING = {
+    "lamar": "LaMAR's counting (every queries.txt key, a rig expanded to every camera of "
+             "rigs.txt)",
+    "per query image": "per query image present (--recall_per_image)",
+}
+
+
 def format_table(results: dict) -> str:
-    """Paper-style text table: per re-ranker and device, top 1 / top 10 recall, retrieval metrics."""
+    """Paper-style text table: per re-ranker and device, top 1 / top 10 recall and the retrieval
+    metrics of that device's queries; a pooled `all` row of retrieval metrics per re-ranker."""
     header = (
         f"{'re-ranker':<13}{'device':<10}{'#q':>5}"
         f"{'top1 1°/10cm':>14}{'top1 5°/1m':>12}{'top10 1°/10cm':>15}{'top10 5°/1m':>13}"
@@ -21,15 +29,23 @@ def format_table(results: dict) -> str:
     lines = [header, "-" * len(header)]
     for name, res in results["rerankers"].items():
         retrieval = res.get("retrieval") or {}
-        for device, loc in res["localization"].items():
+        rows = dict(res["localization"])
+        if "all" in retrieval:
+            rows["all"] = {"num_queries": None}
+        for device, loc in rows.items():
             cells = [loc.get(top, {}).get(th) for top in ("top1", "top10") for th in THRESHOLDS]
+            r = retrieval.get(device, {})
+            cells += [r.get("map@10"), r.get("recall@10")]
             cells = [f"{c:.1f}" if c is not None else "-" for c in cells]
-            r = [retrieval.get("map@10"), retrieval.get("recall@10")]
-            r = [f"{x:.1f}" if x is not None else "-" for x in r]
+            count = "-" if loc["num_queries"] is None else loc["num_queries"]
             lines.append(
-                f"{name:<13}{device:<10}{loc['num_queries']:>5}"
-                f"{cells[0]:>14}{cells[1]:>12}{cells[2]:>15}{cells[3]:>13}{r[0]:>9}{r[1]:>8}"
+                f"{name:<13}{device:<10}{count:>5}"
+                f"{cells[0]:>14}{cells[1]:>12}{cells[2]:>15}{cells[3]:>13}{cells[4]:>9}{cells[5]:>8}"
             )
+    counting = COUNTING.get(results.get("pose_counting"))
+    if counting:
+        lines += [f"#q, recall: {counting}.",
+                  "mAP@10, R@10: the query_val images with a relevant map image; all = pooled."]
     return "\n".join(lines)
 
 

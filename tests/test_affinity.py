@@ -7,10 +7,11 @@ import pytest
 import torch
 
 from gcsa_hloc.affinity import (
-    apply_radio_dropout, batch_affinities, drop_query_radio, heading_affinity, positional_db, radio_affinity,
+    OFFICIAL_CONVENTIONS, apply_radio_dropout, batch_affinities, check_conf, drop_query_radio,
+    heading_affinity, official_conf, positional_db, radio_affinity,
 )
 from gcsa_hloc.geometry import camera_heading, fov_overlap, sector_overlap
-from gcsa_hloc.side_info import DELTA_MAX, SideInfo
+from gcsa_hloc.side_info import DELTA_MAX, SideInfo, radio_distance
 
 QUARTER = math.pi / 4 * 100  # area of a 90 degree sector of radius 10
 
@@ -132,6 +133,41 @@ def test_radio_affinity():
     assert float(s[0, 0, 2]) == pytest.approx(1 - 2.5e-4 * 5)
     assert s[0, 3].eq(0).all() and s[0, :, 3].eq(0).all()  # no radio: constant, no help
     assert torch.equal(s, s.transpose(1, 2))
+
+
+def test_empty_radio_defect_applies_the_formula_to_all_unseen_descriptors():
+    """The reference's convention: an image without radio keeps its all-DELTA_MAX descriptor."""
+    rng = np.random.default_rng(3)
+    delta = np.full((1, 40, 60), DELTA_MAX)
+    for i in range(2, 40):  # typical images: 1 to 25 sources at -90..-40 dBm
+        seen = rng.choice(60, rng.integers(1, 26), replace=False)
+        delta[0, i, seen] = radio_distance(rng.uniform(-90, -40, len(seen)), 2400.0)
+    radio = torch.tensor(delta, dtype=torch.float32)  # images 0 and 1 observed nothing
+    has = (radio < DELTA_MAX).any(-1)
+    s = radio_affinity(radio, has, empty_radio_defect=True)
+    formula = 1 - 2.5e-4 * np.linalg.norm(delta[0, :, None] - delta[0, None], axis=-1)
+    np.testing.assert_allclose(s[0].numpy(), formula, rtol=0, atol=1e-6)
+    empty = s[0, 0, 2:]
+    assert float(empty.min()) >= 0.33 and float(empty.max()) < 1 and s[0, 0, 1] == 1
+    ours = radio_affinity(radio, has)
+    assert ours[0, :2].eq(0).all() and torch.equal(ours[0, 2:, 2:], s[0, 2:, 2:])
+    # an empty vocabulary (a scene without radio): every descriptor is the same, s = 1
+    none = torch.zeros(1, 3, 0)
+    assert radio_affinity(none, torch.zeros(1, 3, dtype=torch.bool), empty_radio_defect=True).eq(1).all()
+
+
+def test_official_conventions_switch_the_reference_defects_on():
+    side = make_side()
+    side.radio[2], side.has_radio[2] = DELTA_MAX, False
+    index = torch.tensor([[0, 1, 2, 3]])
+    ours, official = (batch_affinities(["radio"], side, index, conf=c)[0]
+                      for c in (None, OFFICIAL_CONVENTIONS))
+    assert ours[0, 2].eq(0).all() and (official[0, 2] > 0.33).all()
+    assert official_conf(["positional-db", "radio"]) == OFFICIAL_CONVENTIONS
+    assert official_conf(["positional-db", "heading"]) == dict(radius=50.0, max_dz=None,
+                                                               early_out_defect=True)
+    with pytest.raises(ValueError, match="empty_radio_defect"):
+        check_conf({"empty_radio_defect": 1})
 
 
 def test_radio_dropout():

@@ -17,6 +17,7 @@ from gcsa_hloc.model import read_checkpoint
 SYNTH, TRAIN, VIZ = "gcsa_hloc.synthetic", "gcsa_hloc.train", "gcsa_hloc.visualization"
 COMPARE, SFM, HLOC = "pipelines.compare_rerankers", "pipelines.train_from_sfm", \
     "pipelines.hloc_example"
+SPREAD = "pipelines.seed_spread"
 
 
 def fit(g):
@@ -198,6 +199,16 @@ CASES = [
     Case("hloc-checkpoint-truncated", HLOC,
          lambda g, t: hloc(g, t, "--checkpoint", bad_file(t, "truncated", g.checkpoint)),
          lambda g, t: ["--checkpoint", t / "bad-truncated.pt"]),
+    # the spread over seeds
+    Case("spread-results-missing", SPREAD, lambda g, t: [g.results_json, t / "nope.json"],
+         lambda g, t: [t / "nope.json"]),
+    Case("spread-results-garbage", SPREAD,
+         lambda g, t: [g.results_json, bad_file(t, "garbage", g.results_json)],
+         lambda g, t: [t / "bad-garbage.json"]),
+    Case("spread-one-run", SPREAD, lambda g, t: [g.results_json], lambda g, t: ["at least two"]),
+    Case("spread-output-is-an-input", SPREAD,
+         lambda g, t: [g.results_json, g.results_json, "--output", g.results_json],
+         lambda g, t: ["--output", g.results_json], watch=lambda g, t: [t, g.results_json.parent]),
 ]
 
 

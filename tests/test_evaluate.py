@@ -4,7 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from gcsa_hloc.evaluate import load_labels, load_table, pose_errors, pose_recall, retrieval_metrics
+from gcsa_hloc.evaluate import (expand_rigs, lamar_pose_errors, load_labels, load_table, pose_errors,
+                                pose_recall, retrieval_metrics)
 from gcsa_hloc.io import FormatError, write_global_descriptors
 
 
@@ -60,6 +61,36 @@ def test_pose_errors_and_recall():
 def _write_gt(path, topk, labels, q_names, db_names):
     np.savez(path, topk=topk, labels=labels, num_pos=labels.sum(1), query_names=q_names,
              db_names=db_names, scores=np.zeros(topk.shape, np.float32))
+
+
+def shifted(T, dx):
+    out = np.array(T, float)
+    out[0, 3] += dx
+    return out
+
+
+def test_lamar_counting_expands_rigs_to_every_camera():
+    """LaMAR counts a rig frame once per camera of rigs.txt, whichever images exist; per image
+    the same estimates weigh frames by their images. Rig: 2 cameras 10 cm apart; frame 1 has
+    both images and is 2 m off, frame 2 has one image and is right, frame 3 is not localized."""
+    left, right = np.eye(4), np.eye(4)
+    left[0, 3], right[0, 3] = -0.05, 0.05
+    rigs = {"rig": {"cam_l": left, "cam_r": right}}
+    gt = {(1, "rig"): np.eye(4), (2, "rig"): shifted(np.eye(4), 3.0),
+          (3, "rig"): shifted(np.eye(4), 6.0), (4, "phone"): np.eye(4)}
+    est = {(1, "rig"): shifted(gt[(1, "rig")], 2.0), (2, "rig"): gt[(2, "rig")],
+           (4, "phone"): shifted(np.eye(4), 0.05)}
+    expanded = expand_rigs(gt, rigs)
+    assert set(expanded) == {(1, "cam_l"), (1, "cam_r"), (2, "cam_l"), (2, "cam_r"),
+                             (3, "cam_l"), (3, "cam_r"), (4, "phone")}
+    np.testing.assert_allclose(expanded[(2, "cam_r")][:3, 3], [3.05, 0, 0])
+    rot, trans = lamar_pose_errors(est, gt, rigs)
+    assert len(rot) == 7 and np.isinf(trans).sum() == 2
+    assert pose_recall(rot, trans)["(5deg, 1m)"] == pytest.approx(3 / 7)  # frame 2 x 2, phone
+    # per image present (frame 1: both cameras, frame 2: cam_l only, frame 3: cam_r only)
+    images = {k: v for k, v in expanded.items() if k not in {(2, "cam_r"), (3, "cam_l")}}
+    per_image = pose_recall(*pose_errors(expand_rigs(est, rigs), images))["(5deg, 1m)"]
+    assert per_image == pytest.approx(2 / 5)
 
 
 def test_labels_checked_against_descriptors(tmp_path):

@@ -1,10 +1,13 @@
 """End to end: the hloc-style example pipeline on the tiny scene exported to hloc's layout."""
 import shutil
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from gcsa_hloc import features, hloc_export
 from gcsa_hloc.capture import Capture
+from gcsa_hloc.evaluate import pose_errors
 from gcsa_hloc.io import pairs_to_retrieval, read_pairs
 from gcsa_hloc.localize import read_results
 from gcsa_hloc.model import read_checkpoint
@@ -91,3 +94,30 @@ def test_affinities_follow_the_side_information(tiny_scene, tmp_path):
     assert supported_affinities(compass, names) == ["positional-db", "radio", "heading"]
     assert (choose_conf(48, False), choose_conf(360, False), choose_conf(48, True)) == (
         "tiny", "cpu", "lamar")
+
+
+def readme_block(heading: str) -> str:
+    """The first ```python block under a `## heading` of the README."""
+    text = (Path(__file__).parents[1] / "README.md").read_text()
+    section = text.split(f"## {heading}\n", 1)[1]
+    return section.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def test_readme_drop_in_runs_as_written(run, tmp_path, monkeypatch):
+    """The README's hloc script, executed as it is printed, on the tiny export: the paths it
+    names lead to this module's dataset and a copy of its outputs (features, descriptors)."""
+    dataset, outputs, _ = run
+    (tmp_path / "datasets").mkdir()
+    (tmp_path / "datasets/hloc-synth").symlink_to(dataset)
+    copy = tmp_path / "outputs/hloc-synth"
+    copy.mkdir(parents=True)
+    for name in ("feats-aliked-n16-k512.h5", "global-feats-vlad.h5", "global-feats-vlad-vocab.npz"):
+        shutil.copy(outputs / name, copy / name)
+    monkeypatch.chdir(tmp_path)
+    exec(compile(readme_block("Drop-in for an hloc script"), "README.md", "exec"), {})
+    gt = read_results(dataset / hloc_export.QUERY_GT)
+    est = read_results(copy / "results-gcsa10.txt")
+    rot, trans = pose_errors(est, gt)
+    assert np.mean((rot < 5) & (trans < 1)) >= 0.5, (rot, trans)  # 15 queries, top-10 pairs
+    assert read_checkpoint(next(copy.glob("gcsa/train/gcsa-*/gcsa.pt")))["affinity"] == [
+        "positional-db"]

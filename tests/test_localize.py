@@ -7,6 +7,7 @@ import pytest
 from gcsa_hloc import localize, matching, synthetic
 from gcsa_hloc.capture import Capture, reconstruction_from_images
 from gcsa_hloc.geometry import invert_pose, pose_matrix, rotation_error_deg
+from gcsa_hloc.ground_truth import MIN_SCORE, score_pairs
 from gcsa_hloc.io import FormatError, names_to_pair, write_pairs
 
 from helpers import CAMERA, look_at, shared_features  # noqa: E402
@@ -203,11 +204,37 @@ def room(tiny_scene, tmp_path_factory):
                 matches=matches, out=out)
 
 
+def triangulable(room: dict, candidates: list[str]) -> list[str]:
+    """The `candidates` that the room's ground-truth labels relate to two other views that
+    are related to each other: views that see points triangulated without them."""
+    names, records = room["names"], room["records"]
+    scores, _ = score_pairs(room["pairs"], room["feats"], room["matches"],
+                            {n: records[n].camera for n in names},
+                            {n: records[n].cam_to_world for n in names})
+    index = {n: i for i, n in enumerate(names)}
+    related = np.zeros((len(names), len(names)), int)
+    rows, cols = np.array([[index[a], index[b]] for a, b in room["pairs"]]).T
+    related[rows, cols] = related[cols, rows] = scores >= MIN_SCORE
+    in_triangle = ((related @ related) * related).sum(1) > 0
+    return [n for n in candidates if in_triangle[index[n]]]
+
+
 def test_held_out_map_images_localize(room):
-    """Leave each phone image of the room out of the map, triangulate the rest, localize it."""
+    """Leave each phone view of the room that overlaps the rest (below) out of the map,
+    triangulate the rest, localize it: every one is localized within (1 deg, 0.1 m).
+
+    The held-out views are the phone views that see points of the rest of the map: related
+    by the ground-truth labels (Sampson score of their matches under the true poses,
+    `ground_truth.score_pairs`) to two map views related to each other, which triangulate
+    the points. The tiny scene has 4 views per room and subsession, headings spread all
+    around: a phone view may overlap one other view or none, and then has nothing to be
+    localized from (3 of the 8 here; their field-of-view sectors and frustums overlap the
+    others as much as those of the 5 kept, so the geometry of the poses alone cannot tell)."""
     phones = [n for n in room["names"] if "/ios_" in n]
-    supported, errors = 0, []
-    for held in phones:
+    held_out = triangulable(room, phones)
+    assert len(held_out) >= len(phones) / 2, (held_out, phones)  # not a vacuous test
+    errors = {}
+    for held in held_out:
         rest = [n for n in room["names"] if n != held]
         pairs = room["out"] / "pairs-map.txt"
         write_pairs(pairs, [p for p in room["pairs"] if held not in p])
@@ -220,16 +247,10 @@ def test_held_out_map_images_localize(room):
             np.testing.assert_allclose(im.cam_from_world().matrix(), gt, atol=1e-9)
         res = localize.localize(rec, [localize.Query(held, room["records"][held].camera)],
                                 {held: rest}, room["feats"], room["matches"])
-        if held not in res:
-            continue
+        assert held in res, (held, errors)
         rot, dist = pose_errors(res[held]["cam_to_world"], room["records"][held].cam_to_world)
-        errors.append((held[-16:], res[held]["num_inliers"], round(rot, 3), round(dist, 4)))
-        if res[held]["num_inliers"] >= 20:  # well-supported poses are precise
-            supported += 1
-            assert rot < 1.0 and dist < 0.1, errors
-    # the tiny scene has 4 views per room and subsession, headings spread all around: a held-out
-    # view may overlap no other (then a handful of chance inliers, and a wrong pose)
-    assert supported >= len(phones) / 2, errors
+        errors[held[-16:]] = (res[held]["num_inliers"], round(rot, 3), round(dist, 4))
+        assert rot < 1.0 and dist < 0.1, errors
 
 
 def test_results_file_roundtrip_and_bad_line(tmp_path):

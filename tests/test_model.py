@@ -106,3 +106,20 @@ def test_load_checkpoint_rejects_bad_files(tmp_path):
         load_checkpoint(tmp_path / "bad.pt")
     with pytest.raises(FileNotFoundError):
         load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_stage1_builds_no_affinity_projection():
+    """Zero layers: Wbar is unused, so not built (reference stage-1 checkpoints have none)."""
+    assert set(_model(layers=0).state_dict()) == {"input_proj.weight", "input_proj.bias"}
+    assert "affinity_proj.weight" in _model(layers=1).state_dict()
+
+
+def test_load_checkpoint_names_misshapen_weights(tmp_path):
+    path = save_checkpoint(tmp_path / "gcsa.pt", _model(aff_dim=L), ["positional-db"])
+    ckpt = torch.load(path, weights_only=True)
+    assert ckpt["affinity_conf"] == {}  # ours always say how their affinities were computed
+    ckpt["model"]["affinity_proj.weight"] = torch.zeros(24, 3)
+    torch.save(ckpt, path)
+    with pytest.raises(ValueError, match=r"gcsa.pt.*wrong shapes \['affinity_proj.weight "
+                                         r"\(24, 3\) instead of \(24, 13\)'\]"):
+        load_checkpoint(path)

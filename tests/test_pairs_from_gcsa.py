@@ -12,6 +12,7 @@ import pytest
 import torch
 
 from gcsa_hloc import side_info
+from gcsa_hloc.errors import FormatError
 from gcsa_hloc.io import list_h5_names, read_pairs, write_global_descriptors
 from gcsa_hloc.model import GCSA, save_checkpoint
 from gcsa_hloc.pairs_from_gcsa import cli, main
@@ -97,6 +98,14 @@ def test_lists_multiple_files_and_colmap_model(files, caplog):
     main(files["path"], out, 20, query_prefix="query/", db_model=model, reranker="none")  # 20 > 10
     assert {r for rs in by_query(out).values() for r in rs} <= set(files["db"][:10])
     assert "exceeds the database size 10: capped" in caplog.text
+    expected = by_query(out)
+    for name in ("cameras.bin", "points3D.bin", "rigs.bin", "frames.bin"):  # hloc: images.bin only
+        (model / name).unlink(missing_ok=True)
+    main(files["path"], out, 20, query_prefix="query/", db_model=model, reranker="none")
+    assert by_query(out) == expected
+    (model / "images.bin").write_bytes((model / "images.bin").read_bytes()[:-5])
+    with pytest.raises(FormatError, match="images.bin is truncated"):
+        main(files["path"], out, 20, query_prefix="query/", db_model=model, reranker="none")
 
 
 @pytest.mark.parametrize("reranker", ["aqe", "alpha_qe", "superglobal"])

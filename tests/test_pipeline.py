@@ -12,11 +12,13 @@ import numpy as np
 import pytest
 
 from gcsa_hloc import synthetic
+from gcsa_hloc.capture import Capture
 from gcsa_hloc.evaluate import load_labels
 from gcsa_hloc.io import find_pair, list_h5_names, pairs_to_retrieval, read_global_descriptors, read_pairs
 from gcsa_hloc.model import GCSA, save_checkpoint
 from gcsa_hloc.rerank import RERANKERS
 from pipelines import compare_rerankers, lamar_localize
+from pipelines.report import format_table
 
 from helpers import PIPELINE_ARGS
 
@@ -46,15 +48,68 @@ def test_json_schema(run):
                 assert set(loc[top]) == {"1deg_10cm", "5deg_1m"}
                 assert all(0 <= v <= 100 for v in loc[top].values())
                 assert loc[top]["1deg_10cm"] <= loc[top]["5deg_1m"]
-        if name != "oracle":
-            assert set(entry["retrieval"]) == {"map@10", "recall@10"}
-            assert all(0 <= v <= 100 for v in entry["retrieval"].values())
+        if name != "oracle":  # per device and pooled
+            retrieval = entry["retrieval"]
+            assert set(retrieval) == {"phone", "hololens", "all"}
+            for metrics in retrieval.values():
+                assert set(metrics) == {"num_queries", "map@10", "recall@10"}
+                assert 0 <= metrics["map@10"] <= 100 and 0 <= metrics["recall@10"] <= 100
+            assert retrieval["all"]["num_queries"] == (retrieval["phone"]["num_queries"]
+                                                       + retrieval["hololens"]["num_queries"])
+            assert min(r["map@10"] for r in retrieval.values()) <= retrieval["all"]["map@10"]
+            assert retrieval["all"]["map@10"] <= max(r["map@10"] for r in retrieval.values())
     assert (report_dir(out, scene) / "results.png").stat().st_size > 0
     # every step in its own folder with its configuration; LaMAR submission poses per session
     for step in on_disk["steps"].values():
         assert json.loads((out / step / "configuration.json").read_text())["key"] in step
     poses = out / on_disk["rerankers"]["gcsa"]["poses"]["top1"]
     assert (poses / f"poses_{scene.name}_query_val_hololens.txt").exists()
+
+
+def test_pose_recall_counted_as_lamar_counts_it(run):
+    """HoloLens: one pose per queries.txt key and rig camera of rigs.txt (also cameras without
+    an image); with --recall_per_image one per query image, from the same localization."""
+    scene, out, results = run
+    session = Capture(scene).session("query_val_hololens")
+    cameras = sum(len(session.rigs[rig]) for _, rig in session.queries)
+    images = len(session.query_images())
+    assert images < cameras  # the tiny scene has partial rig frames
+    per_image = lamar_localize.main(["--scene_dir", str(scene), "--outputs", str(out),
+                                     "--reranker", "none", "gcsa", "--recall_per_image",
+                                     "--no_pictures", "--json", str(out / "per-image.json"),
+                                     *ARGS])
+    assert results["pose_counting"] == "lamar"
+    assert per_image["pose_counting"] == "per query image"
+    for name in ("none", "gcsa"):
+        lamar = results["rerankers"][name]["localization"]
+        mine = per_image["rerankers"][name]["localization"]
+        assert lamar["hololens"]["num_queries"] == cameras
+        assert mine["hololens"]["num_queries"] == images
+        assert lamar["phone"] == mine["phone"]  # single cameras count the same either way
+        assert per_image["rerankers"][name]["poses"] == results["rerankers"][name]["poses"]
+    assert "LaMAR's counting" in format_table(results)
+
+
+def test_same_command_same_numbers(run, tmp_path):
+    """A second cold run of the same command into fresh outputs gives the same results and
+    byte-identical step outputs: triangulation, label draws, training and RANSAC are all
+    seeded by --seed."""
+    scene, out, results = run
+    fresh = tmp_path / "outputs"
+    again = lamar_localize.main(["--scene_dir", str(scene), "--outputs", str(fresh),
+                                 "--reranker", "none", "gcsa", "--no_pictures", *ARGS])
+    assert again["steps"] == results["steps"]
+    for name in ("none", "gcsa"):
+        assert again["rerankers"][name] == results["rerankers"][name], name
+    folders = [*again["steps"].values(), *(again["rerankers"][n]["poses"][k]
+                                           for n in ("none", "gcsa") for k in ("top1", "top10"))]
+    compared = 0
+    for folder in folders:
+        for path in (fresh / folder).rglob("*"):
+            if path.suffix in (".txt", ".bin", ".npz", ".pt") and path.is_file():
+                assert path.read_bytes() == (out / path.relative_to(fresh)).read_bytes(), path
+                compared += 1
+    assert compared >= 10
 
 
 def test_none_reproduces_hloc_retrieval(run):

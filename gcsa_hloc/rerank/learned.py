@@ -2,7 +2,10 @@
 
 Both wrap `gcsa_hloc.model.GCSA`; CSA is the configuration without projection and without
 side-information affinities. The checkpoint's "affinity" list says which side affinities to
-compute (gcsa_hloc.affinity); the top K candidates are re-ranked, the rest keep their order.
+compute (gcsa_hloc.affinity), with the options it was trained with: its "affinity_conf", or for
+an official checkpoint (none) the reference's conventions; the top K candidates are re-ranked,
+the rest keep their order. A stage-1 checkpoint (no GNN layer) re-ranks them by the similarity
+of its projected descriptors, as the reference does.
 """
 from __future__ import annotations
 
@@ -12,7 +15,7 @@ import torch
 from torch import Tensor
 
 from .. import logger
-from ..affinity import NEEDS, batch_affinities, check_conf, check_names
+from ..affinity import NEEDS, batch_affinities, check_conf, check_names, official_conf
 from ..errors import FormatError, UserError
 from .base import Reranker, order_by
 
@@ -25,7 +28,7 @@ class GCSAReranker(Reranker):
 
     def __init__(self, conf: dict | None = None, checkpoint: Path | str | None = None):
         super().__init__(conf)
-        from ..model import load_checkpoint
+        from ..model import is_official, load_checkpoint
 
         if checkpoint is None:
             raise UserError(f"Re-ranker {self.name} needs a checkpoint (--checkpoint).")
@@ -46,14 +49,30 @@ class GCSAReranker(Reranker):
                 f"Checkpoint {self.checkpoint} was trained for affinities {self.affinity}, "
                 f"expected {list(expected)}: use a checkpoint for this affinity set."
             )
-        # the affinities as trained (FoV radius, radio beta, ...), unless the conf overrides them
-        self.affinity_conf = {**(ckpt.get("affinity_conf") or {}), **(self.conf["affinity_conf"] or {})}
-        if not self.affinity and self.name == "gcsa":
+        if not self.model.layers:
+            logger.info("Checkpoint %s is a stage-1 checkpoint (W only, no GNN layer): %s "
+                        "re-ranks by the similarity of its projected descriptors.",
+                        self.checkpoint, self.name)
+            self.affinity = []  # the network does not read them
+        elif not self.affinity and self.name == "gcsa":
             logger.warning("Checkpoint %s uses no side affinities: gcsa re-ranks from the "
                            "descriptors alone (as csa).", self.checkpoint)
+        self.affinity_conf = self.trained_affinity_conf(ckpt, is_official(ckpt))
         self.needs = tuple(sorted({NEEDS[a][0] for a in self.affinity}))
         self.needs_query_side = any(NEEDS[a][1] == "all" for a in self.affinity)
         self.min_candidates = max(self.model.K, self.model.L)
+
+    def trained_affinity_conf(self, ckpt: dict, official: bool) -> dict:
+        """The affinity options as trained (FoV radius, radio beta, the reference's conventions
+        for an official checkpoint), with the conf's "affinity_conf" on top."""
+        trained = official_conf(self.affinity) if official else ckpt.get("affinity_conf") or {}
+        conf = {**trained, **(self.conf["affinity_conf"] or {})}
+        if official and self.affinity:
+            used = ", ".join(f"{k}={conf[k]}" for k in trained)
+            logger.info("Checkpoint %s has no affinity_conf, an official GCSA one: its affinities "
+                        "follow the reference's conventions (%s; --reranker_conf "
+                        "'{\"affinity_conf\": {...}}' overrides).", self.checkpoint, used)
+        return conf
 
     def check_conf(self) -> None:
         """The options' types (before the checkpoint is read); the affinity options' values."""
