@@ -183,7 +183,7 @@ def test_identity_projection_trains_stage2_only(toy, side_from_clusters):
     """proj_dim None (the cpu conf): W is the identity, no stage 1 is trained."""
     model, ckpt = load_checkpoint(_run(toy, toy / "identity", {**CONF, "proj_dim": None, "epochs": 1}))
     assert isinstance(model.input_proj, torch.nn.Identity) and model.conf["proj_dim"] == D
-    assert not (toy / "identity" / "stage1").exists() and ckpt["stage1"] == "None"
+    assert not (toy / "identity" / "stage1").exists() and ckpt["stage1"] is None
 
 
 def test_empty_training_set_is_an_error(tmp_path):
