@@ -22,6 +22,19 @@ def look_at(center, target, up=(0, 0, 1)) -> np.ndarray:
     return T
 
 
+def write_projected_keypoints(fd, name: str, points: np.ndarray, cam_to_world: np.ndarray):
+    """Features of `name` in an open hloc features file: keypoints the exact projections of
+    `points` through CAMERA (inside the image), uncertainty 1; returns its group."""
+    Tc = np.linalg.inv(cam_to_world)
+    x = np.asarray(CAMERA.img_from_cam(points @ Tc[:3, :3].T + Tc[:3, 3]))
+    assert np.all((x > 0) & (x < [CAMERA.width, CAMERA.height]))
+    g = fd.create_group(name)
+    g.create_dataset("keypoints", data=(x - 0.5).astype(np.float32))
+    g.create_dataset("image_size", data=np.array([CAMERA.width, CAMERA.height]))
+    g["keypoints"].attrs["uncertainty"] = 1.0
+    return g
+
+
 def shared_features(tmp_path_factory, scene: Path, names: list[str]) -> Path:
     """Default local features of `names`, in one file per test session (extracted once)."""
     path = tmp_path_factory.getbasetemp() / "shared-features" / "feats.h5"

@@ -10,7 +10,7 @@ from gcsa_hloc.geometry import invert_pose, pose_matrix, rotation_error_deg
 from gcsa_hloc.ground_truth import MIN_SCORE, score_pairs
 from gcsa_hloc.io import FormatError, names_to_pair, write_pairs
 
-from helpers import CAMERA, look_at, shared_features  # noqa: E402
+from helpers import CAMERA, look_at, shared_features, write_projected_keypoints  # noqa: E402
 
 
 def pose_errors(T_est, T_gt) -> tuple[float, float]:
@@ -38,14 +38,8 @@ def exact(tmp_path):
     feats = tmp_path / "feats.h5"
     with h5py.File(feats, "w") as fd:
         for name, T in poses.items():
-            Tc = invert_pose(T)
-            x = np.asarray(CAMERA.img_from_cam(X @ Tc[:3, :3].T + Tc[:3, 3]))
-            assert np.all((x > 0) & (x < [320, 240]))
-            g = fd.create_group(name)
-            g.create_dataset("keypoints", data=(x - 0.5).astype(np.float32))
+            g = write_projected_keypoints(fd, name, X, T)
             g.create_dataset("descriptors", data=np.zeros((4, len(X)), np.float32))
-            g.create_dataset("image_size", data=np.array([320, 240]))
-            g["keypoints"].attrs["uncertainty"] = 1.0
     names = sorted(poses)
     matches = tmp_path / "matches.h5"
     with h5py.File(matches, "w") as fd:

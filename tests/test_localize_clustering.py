@@ -8,7 +8,7 @@ from gcsa_hloc import localize
 from gcsa_hloc.geometry import invert_pose, pose_matrix
 from gcsa_hloc.io import names_to_pair, write_pairs
 
-from helpers import CAMERA, look_at  # noqa: E402
+from helpers import CAMERA, look_at, write_projected_keypoints  # noqa: E402
 
 SHIFT = np.array([40.0, 0, 0])  # where the look-alike copy of the place stands
 
@@ -82,13 +82,7 @@ def look_alike(tmp_path):
     feats, matches = tmp_path / "feats.h5", tmp_path / "matches.h5"
     with h5py.File(feats, "w") as ff, h5py.File(matches, "w") as fm:
         for name, T in poses.items():
-            Tc = invert_pose(T)
-            x = np.asarray(CAMERA.img_from_cam(X @ Tc[:3, :3].T + Tc[:3, 3]))
-            assert np.all((x > 0) & (x < [320, 240]))
-            g = ff.create_group(name)
-            g.create_dataset("keypoints", data=(x - 0.5).astype(np.float32))
-            g.create_dataset("image_size", data=np.array([320, 240]))
-            g["keypoints"].attrs["uncertainty"] = 1.0
+            write_projected_keypoints(ff, name, X, T)
             for db, (_, seen) in views.items():  # query keypoint i <-> the view's point i
                 m = np.full(len(X), -1, np.int16)
                 m[first_point[db]:first_point[db] + len(seen)] = np.arange(len(seen))
