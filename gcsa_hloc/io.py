@@ -476,15 +476,27 @@ def read_model_image_names(path: Path | str, what: str = "Reference model") -> l
     if (path / "images.bin").is_file():
         return _image_names_bin(path / "images.bin", what)
     if (path / "images.txt").is_file():
-        lines = [line for _, line in text_lines(path / "images.txt")
-                 if line.strip() and not line.startswith("#")]
-        try:  # two lines per image: "IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME", its points
-            return [line.split(maxsplit=9)[9].strip() for line in lines[::2]]
-        except IndexError:
-            raise FormatError(f"{what}: {path / 'images.txt'} is not a COLMAP images file "
-                              "(lines 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME').") from None
+        return _image_names_txt(path / "images.txt", what)
     raise MissingInputError(f"{what}: {path} holds neither images.bin nor images.txt "
                             "(a COLMAP model folder).")
+
+
+def _image_names_txt(path: Path, what: str) -> list[str]:
+    """Names in a COLMAP images.txt, read as COLMAP reads it: a non-blank, non-comment line
+    "IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME", then its 2D points line, blank when the
+    image has none (a model without points)."""
+    names, points_line = [], False
+    for lineno, line in text_lines(path):
+        if points_line:
+            points_line = False
+        elif line.strip() and not line.startswith("#"):
+            fields = line.split(maxsplit=9)
+            if len(fields) < 10:
+                raise FormatError(f"{what}: {path}:{lineno}: expected 'IMAGE_ID QW QX QY QZ TX TY "
+                                  f"TZ CAMERA_ID NAME', got {line.rstrip()!r}")
+            names.append(fields[9].strip())
+            points_line = True
+    return names
 
 
 def _image_names_bin(path: Path, what: str) -> list[str]:

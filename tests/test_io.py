@@ -131,3 +131,35 @@ def test_write_pairs_names_the_bad_pair(tmp_path, bad):
     assert (tmp_path / "ok.txt").read_text() == "q/1.jpg db/2.jpg\n" * 3
     io.write_pairs(tmp_path / "empty.txt", iter([]))
     assert (tmp_path / "empty.txt").read_text() == ""
+
+
+def test_model_image_names_from_images_file_alone(tmp_path):
+    """hloc's --db_model reads only images.bin/.txt: names of a model without points (a blank
+    points line per image in the text format) and of one with points, in either format."""
+    import pycolmap
+
+    from gcsa_hloc.io import read_model_image_names
+
+    rec = pycolmap.Reconstruction()
+    rec.add_camera_with_trivial_rig(pycolmap.Camera(model="SIMPLE_PINHOLE", width=10, height=10,
+                                                    params=[5, 5, 5], camera_id=1))
+    names = [f"db/{i}.jpg" for i in range(1, 6)]
+    for i, name in enumerate(names, 1):
+        points = pycolmap.Point2DList([pycolmap.Point2D(np.array([1.0, 2.0]))] * (i % 2))
+        rec.add_image_with_trivial_frame(
+            pycolmap.Image(name=name, camera_id=1, image_id=i, points2D=points),
+            pycolmap.Rigid3d())
+    for fmt in ("bin", "txt"):
+        folder = tmp_path / fmt
+        folder.mkdir()
+        if fmt == "bin":
+            rec.write(str(folder))
+        else:
+            rec.write_text(str(folder))
+        for other in folder.iterdir():
+            if other.name != f"images.{fmt}":
+                other.unlink()
+        assert sorted(read_model_image_names(folder)) == names, fmt
+    (tmp_path / "txt" / "images.txt").write_text("# comment\n1 1 0 0 0 0 0 0 1\n\n")
+    with pytest.raises(io.FormatError, match=r"images.txt:2: expected .IMAGE_ID"):
+        read_model_image_names(tmp_path / "txt")
