@@ -41,7 +41,7 @@ DEFAULT_CONF = dict(
 SWITCHES = ("early_out_defect", "mirror_defect", "empty_radio_defect")
 # The conventions the reference implementation trained its checkpoints with: LaMAR's defects;
 # MSLS (the heading affinity) has its own FoV radius, no height cut, and a correct heading.
-OFFICIAL_CONVENTIONS = dict(early_out_defect=True, mirror_defect=True, empty_radio_defect=True)
+OFFICIAL_CONVENTIONS = dict.fromkeys(SWITCHES, True)
 OFFICIAL_MSLS = dict(radius=50.0, max_dz=None, early_out_defect=True)
 
 

@@ -13,7 +13,8 @@
     with `rig=True` as one generalised absolute pose per rig frame. A failed query gets no
     pose (no fallback to a retrieved image's pose). With `covisibility_clustering` (hloc's),
     each cluster of retrieved images linked by common 3D points is localized on its own and
-    the pose with the most inliers is kept.
+    the pose with the most inliers is kept (with `cluster_by_rank`: the first cluster, in the
+    order of its best-ranked image, that gives a pose).
 (c) Poses go to hloc's results format (`name qw qx qy qz tx ty tz`, cam_from_world; the name
     is the full image name, since LaMAR basenames repeat across cameras) and optionally to
     LaMAR's trajectories format (`timestamp, device_id, qw, .., tz`, camera/rig-to-world,

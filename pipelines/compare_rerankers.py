@@ -14,13 +14,13 @@ trained variants and the report go to `compare/` beside the results.json.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Sequence
 
 from gcsa_hloc import evaluate, logger, train
 from gcsa_hloc.errors import (FormatError, UnknownNameError, UserError, command, existing_dir,
                               existing_file, output_dir)
+from pipelines import report
 
 # table label -> (method, training conf overrides)
 VARIANTS: dict[str, tuple[str, dict]] = {
@@ -41,10 +41,7 @@ def run_inputs(results: Path, outputs: Path | None = None) -> dict[str, Path]:
     results = Path(results)
     existing_file("--results", results)
     existing_dir("--outputs", outputs)
-    try:
-        steps = json.loads(results.read_text()).get("steps")
-    except (ValueError, AttributeError):  # not JSON (emptied, truncated), or not a dict
-        steps = None
+    steps = (report.read_json(results) or {}).get("steps")
     if not isinstance(steps, dict) or not all(isinstance(v, str) for v in steps.values()):
         raise FormatError(f"--results: {results} is not the results.json of a lamar_localize "
                           "run (no 'steps' entry of step folders; emptied or truncated?).")

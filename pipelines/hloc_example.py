@@ -8,8 +8,8 @@ The only change from the hloc original is the localization pair generation
 (`pairs_from_retrieval.main(...)` -> `pairs_from_gcsa.main(..., reranker="gcsa", ...)`), plus
 training GCSA on the reference model first (`pipelines.train_from_sfm`). When `hloc` is
 importable its own `extract_features`, `match_features`, `triangulation`, `localize_sfm` and
-`pairs_from_retrieval` run; otherwise ours, with the same signatures (`gcsa_hloc.hloc_compat`). Global descriptors are
-our offline VLAD (hloc's NetVLAD would download weights). Outputs are cached as hloc does:
+`pairs_from_retrieval` run; otherwise ours, with the same signatures (`gcsa_hloc.hloc_compat`).
+Global descriptors are our offline VLAD (hloc's NetVLAD would download weights). Outputs are cached as hloc does:
 features and matches skip what is stored, the triangulated model is built once.
 
 Dataset layout (`python -m gcsa_hloc.hloc_export` writes it from a LaMAR/synthetic scene):
@@ -75,7 +75,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--checkpoint", type=Path, help="GCSA checkpoint (skips training)")
     parser.add_argument("--local_features", default=features.DEFAULT_CONF,
                         choices=sorted(extract_features.confs))
-    parser.add_argument("--matcher", default=matching.DEFAULT_CONF, choices=sorted(match_features.confs))
+    parser.add_argument("--matcher", default=matching.DEFAULT_CONF,
+                        choices=sorted(match_features.confs))
     parser.add_argument("--label_matcher",
                         help="matcher of the GCSA labels (default: LightGlue on CUDA, else mnn)")
     parser.add_argument("--train_conf", choices=sorted(train.CONFS),

@@ -38,10 +38,9 @@ def format_table(results: dict) -> str:
             cells += [r.get("map@10"), r.get("recall@10")]
             cells = [f"{c:.1f}" if c is not None else "-" for c in cells]
             count = "-" if loc["num_queries"] is None else loc["num_queries"]
-            lines.append(
-                f"{name:<13}{device:<10}{count:>5}"
-                f"{cells[0]:>14}{cells[1]:>12}{cells[2]:>15}{cells[3]:>13}{cells[4]:>9}{cells[5]:>8}"
-            )
+            widths = (14, 12, 15, 13, 9, 8)
+            lines.append(f"{name:<13}{device:<10}{count:>5}"
+                         + "".join(f"{c:>{w}}" for c, w in zip(cells, widths)))
     counting = COUNTING.get(results.get("pose_counting"))
     if counting:
         lines += [f"#q, recall: {counting}.",
@@ -53,6 +52,16 @@ def write_json(path: Path, results: dict) -> None:
     """Write the results dict atomically as indented JSON."""
     with atomic_path(path) as tmp:
         tmp.write_text(json.dumps(results, indent=2, sort_keys=False) + "\n")
+
+
+def read_json(path: Path) -> dict | None:
+    """The JSON object `write_json` wrote to `path`, or None if the file holds none (emptied,
+    truncated, not JSON, not an object): callers say what they expected."""
+    try:
+        results = json.loads(Path(path).read_text())
+    except ValueError:  # not JSON, or not UTF-8 text
+        return None
+    return results if isinstance(results, dict) else None
 
 
 def plot_recall_curves(path: Path, errors: dict, max_translation: float = 5.0) -> None:

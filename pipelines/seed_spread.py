@@ -12,7 +12,6 @@ of mAP@10, and writes the same as JSON with `--output`.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 from typing import Sequence
 
@@ -20,7 +19,7 @@ import numpy as np
 
 from gcsa_hloc import logger
 from gcsa_hloc.errors import FormatError, UserError, command, existing_file, output_file
-from gcsa_hloc.io import atomic_path
+from pipelines import report
 
 CELLS = {"top1 5°/1m": ("top1", "5deg_1m"), "top10 5°/1m": ("top10", "5deg_1m"),
          "top1 1°/10cm": ("top1", "1deg_10cm")}
@@ -29,11 +28,8 @@ CELLS = {"top1 5°/1m": ("top1", "5deg_1m"), "top10 5°/1m": ("top10", "5deg_1m"
 def read_results(path: Path) -> dict:
     """A results.json of `pipelines.lamar_localize`; FormatError naming it otherwise."""
     existing_file("results", path)
-    try:
-        results = json.loads(Path(path).read_text())
-    except ValueError:
-        results = None
-    if not isinstance(results, dict) or not isinstance(results.get("rerankers"), dict):
+    results = report.read_json(path)
+    if results is None or not isinstance(results.get("rerankers"), dict):
         raise FormatError(f"{path} is not the results.json of a lamar_localize run.")
     return results
 
@@ -90,8 +86,7 @@ def main(paths: Sequence[Path], output: Path | None = None) -> dict:
     print(f"Mean [min, max] over {len(paths)} runs ({', '.join(map(str, paths))}):")
     print(format_spread(table))
     if output is not None:
-        with atomic_path(output) as tmp:
-            tmp.write_text(json.dumps(table, indent=2) + "\n")
+        report.write_json(output, table)
         logger.info("Wrote the spread to %s.", output)
     return table
 
