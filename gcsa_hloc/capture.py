@@ -22,9 +22,9 @@ import pycolmap
 
 from . import logger
 from .errors import (
-    FormatError, MissingInputError, UnknownNameError, UserError, command, existing_dir,
+    FormatError, MissingInputError, UnknownNameError, command, existing_dir,
 )
-from .geometry import invert_pose, qvec_to_rotmat
+from .geometry import qvec_to_rotmat
 
 CAMERA_SENSOR_TYPES = ("camera", "depth")
 # Number of parameters of every camera model pycolmap knows (the COLMAP models of the spec).
@@ -804,27 +804,13 @@ class Capture:
         return self._sessions[sid]
 
 
-def reconstruction_from_images(records: Sequence[ImageRecord]) -> pycolmap.Reconstruction:
-    """A pycolmap.Reconstruction of posed images (no points), e.g. for hloc triangulation.
-
-    Cameras with identical model, size and parameters are shared; image ids follow `records`.
-    """
-    rec = pycolmap.Reconstruction()
-    camera_ids: dict[tuple, int] = {}
-    for image_id, r in enumerate(records, 1):
-        if r.cam_to_world is None:
-            raise UserError(f"Image {r.name} has no known pose (cam_to_world is None).")
-        cam = r.camera
-        key = (cam.model_name, cam.width, cam.height, tuple(np.asarray(cam.params).tolist()))
-        if key not in camera_ids:
-            camera_ids[key] = len(camera_ids) + 1
-            rec.add_camera_with_trivial_rig(
-                new_camera(cam.model_name, cam.width, cam.height, cam.params, camera_ids[key])
-            )
-        image = pycolmap.Image(name=r.name, camera_id=camera_ids[key], image_id=image_id)
-        cam_from_world = pycolmap.Rigid3d(invert_pose(r.cam_to_world)[:3, :4])
-        rec.add_image_with_trivial_frame(image, cam_from_world)
-    return rec
+def check_sessions(capture: Capture, session_ids: Sequence[str], flag: str) -> None:
+    """UnknownNameError naming `flag`, the scene and its sessions if one of `session_ids` is
+    not a session of `capture`."""
+    unknown = [s for s in session_ids if s not in capture.session_ids]
+    if unknown:
+        raise UnknownNameError(f"{flag}: the scene {capture.root} has no session(s) {unknown}; "
+                               f"its sessions: {capture.session_ids}.")
 
 
 def main(scene: Path, sessions: Sequence[str] | None = None) -> dict[str, dict[str, int]]:

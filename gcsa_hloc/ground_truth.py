@@ -36,7 +36,7 @@ import pycolmap
 import torch
 
 from . import logger
-from .capture import Capture, ImageRecord
+from .capture import Capture, ImageRecord, check_sessions
 from .errors import (UnknownNameError, UserError, command, existing_dir, existing_file,
                      output_file, positive)
 from .features import read_keypoints
@@ -151,15 +151,6 @@ def score_pairs(
     owner, _, _, eps2 = match_sampson_errors(pairs, matches, keypoints, cameras, cam_to_world)
     return (sampson_score(eps2, owner, len(pairs), tau2),
             np.bincount(owner, minlength=len(pairs)))
-
-
-def check_sessions(capture: Capture, session_ids: Sequence[str], flag: str) -> None:
-    """UnknownNameError naming `flag`, the scene and its sessions if one of `session_ids` is
-    not a session of `capture`."""
-    unknown = [s for s in session_ids if s not in capture.session_ids]
-    if unknown:
-        raise UnknownNameError(f"{flag}: the scene {capture.root} has no session(s) {unknown}; "
-                               f"its sessions: {capture.session_ids}.")
 
 
 def select_queries(

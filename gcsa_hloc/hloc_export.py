@@ -27,11 +27,10 @@ from typing import Sequence
 import pycolmap
 
 from . import logger
-from .capture import Capture, reconstruction_from_images
+from .capture import Capture, check_sessions
 from .errors import UserError, command, existing_dir, output_dir
-from .ground_truth import check_sessions
+from .localize import reconstruction_from_images, write_results
 from .io import atomic_path
-from .localize import write_results
 
 QUERY_LIST = "queries/queries_with_intrinsics.txt"
 QUERY_GT = "queries/queries_gt.txt"

@@ -36,12 +36,12 @@ import pycolmap
 from tqdm import tqdm
 
 from . import logger
-from .capture import Capture, camera_from_params, reconstruction_from_images
+from .capture import Capture, ImageRecord, camera_from_params, check_sessions, new_camera
 from .errors import (UnknownNameError, UserError, command, existing_dir, existing_file,
                      output_dir, output_file, positive)
 from .features import read_keypoints
 from .geometry import invert_pose, pose_matrix, pose_to_qvec_tvec
-from .ground_truth import check_sessions, match_sampson_errors
+from .ground_truth import match_sampson_errors
 from .io import FormatError, atomic_path, pairs_to_retrieval, read_model, read_pairs, text_lines
 from .matching import read_matches_flat, unique_pairs
 
@@ -90,6 +90,29 @@ def read_queries_with_intrinsics(path: Path) -> list[Query]:
     if not out:
         raise FormatError(f"{path}: no query (expected lines 'name MODEL W H params...').")
     return out
+
+
+def reconstruction_from_images(records: Sequence[ImageRecord]) -> pycolmap.Reconstruction:
+    """A pycolmap.Reconstruction of posed images (no points), e.g. for hloc triangulation.
+
+    Cameras with identical model, size and parameters are shared; image ids follow `records`.
+    """
+    rec = pycolmap.Reconstruction()
+    camera_ids: dict[tuple, int] = {}
+    for image_id, r in enumerate(records, 1):
+        if r.cam_to_world is None:
+            raise UserError(f"Image {r.name} has no known pose (cam_to_world is None).")
+        cam = r.camera
+        key = (cam.model_name, cam.width, cam.height, tuple(np.asarray(cam.params).tolist()))
+        if key not in camera_ids:
+            camera_ids[key] = len(camera_ids) + 1
+            rec.add_camera_with_trivial_rig(
+                new_camera(cam.model_name, cam.width, cam.height, cam.params, camera_ids[key])
+            )
+        image = pycolmap.Image(name=r.name, camera_id=camera_ids[key], image_id=image_id)
+        cam_from_world = pycolmap.Rigid3d(invert_pose(r.cam_to_world)[:3, :4])
+        rec.add_image_with_trivial_frame(image, cam_from_world)
+    return rec
 
 
 def quiet_colmap() -> None:

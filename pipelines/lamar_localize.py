@@ -40,7 +40,7 @@ from gcsa_hloc import (
     train,
     visualization,
 )
-from gcsa_hloc.capture import Capture, ImageRecord, read_trajectories, reconstruction_from_images
+from gcsa_hloc.capture import Capture, ImageRecord, read_trajectories
 from gcsa_hloc.evaluate import (lamar_pose_errors, load_labels, pose_errors, pose_recall,
                                 ranked_relevance, retrieval_metrics)
 from gcsa_hloc.errors import (UnknownNameError, UserError, about, command, existing_dir,
@@ -272,7 +272,7 @@ def build_map(run: Run, feats: Step, glob: Step, side: Step) -> tuple[Step, Step
                          pairs=pairs, matches=matches, map=map_id)
     if not sfm.done:
         with run.timer("triangulation"):
-            localize.triangulate(sfm / "model", reconstruction_from_images(run.map_images),
+            localize.triangulate(sfm / "model", localize.reconstruction_from_images(run.map_images),
                                  run.image_dir, pairs / "pairs.txt", feats / "features.h5",
                                  matches / "matches.h5", seed=run.args.seed)
         sfm.finish()

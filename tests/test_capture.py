@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from gcsa_hloc import capture
-from gcsa_hloc.capture import Capture, RadioMeasurements, reconstruction_from_images
+from gcsa_hloc.capture import Capture, RadioMeasurements
+from gcsa_hloc.localize import reconstruction_from_images
 from gcsa_hloc.io import FormatError
 from helpers import replace_line
 

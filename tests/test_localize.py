@@ -5,7 +5,8 @@ import pycolmap
 import pytest
 
 from gcsa_hloc import localize, matching, synthetic
-from gcsa_hloc.capture import Capture, reconstruction_from_images
+from gcsa_hloc.capture import Capture
+from gcsa_hloc.localize import reconstruction_from_images
 from gcsa_hloc.geometry import invert_pose, pose_matrix, rotation_error_deg
 from gcsa_hloc.ground_truth import MIN_SCORE, score_pairs
 from gcsa_hloc.io import FormatError, names_to_pair, write_pairs

@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from gcsa_hloc import side_info
-from gcsa_hloc.capture import Capture, ImageRecord, RadioMeasurements, reconstruction_from_images
+from gcsa_hloc.capture import Capture, ImageRecord, RadioMeasurements
+from gcsa_hloc.localize import reconstruction_from_images
 from gcsa_hloc.geometry import camera_heading
 from gcsa_hloc.side_info import DELTA_MAX, load_side_info, radio_descriptors, radio_distance
 
