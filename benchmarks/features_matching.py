@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from gcsa_hloc import features, global_features, ground_truth, matching, synthetic
+from gcsa_hloc import features, geometry, global_features, ground_truth, matching, synthetic
 from gcsa_hloc.capture import Capture
-from gcsa_hloc.io import read_global_descriptors, write_pairs
+from gcsa_hloc.io import read_global_descriptors, read_keypoints, read_matches_flat, write_pairs
 
 
 def timed(fn, *args, **kwargs):
@@ -66,7 +66,7 @@ def main() -> None:
         print(f"{conf_name:12s} {(len(subset) - 1) / dt:6.2f} images/s")
     feats = work / "feats.h5"
     _, dt = timed(features.main, "aliked-n16", image_dir, image_list=names, feature_path=feats)
-    kps = features.read_keypoints(feats, names)
+    kps = read_keypoints(feats, names)
     print(f"all {len(names)} map images (aliked-n16): {dt:.1f} s, "
           f"{np.mean([len(k) for k, _ in kps.values()]):.0f} keypoints/image")
 
@@ -106,7 +106,7 @@ def main() -> None:
           f"mnn {int((mnn & other_floor).sum())} of {int(other_floor.sum())}")
 
     print(f"\n== Sampson scoring of {args.sampson_pairs} pairs vs matching them")
-    owner, idx0, idx1, _ = matching.read_matches_flat(results["aliked+lightglue"][0], pairs)
+    owner, idx0, idx1, _ = read_matches_flat(results["aliked+lightglue"][0], pairs)
     reps = int(np.ceil(args.sampson_pairs / len(pairs)))
     n_pairs = reps * len(pairs)
     counts = np.bincount(owner, minlength=len(pairs))
@@ -123,7 +123,7 @@ def main() -> None:
     x1 = np.tile(pixels[offsets[pb[owner]] + idx1], (reps, 1))
 
     def score_all():
-        eps2 = ground_truth.flat_sampson_errors(Ks[a], Ks[b], Ts[a], Ts[b], owner_t, x0, x1)
+        eps2 = geometry.flat_sampson_errors(Ks[a], Ks[b], Ts[a], Ts[b], owner_t, x0, x1)
         return ground_truth.sampson_score(eps2, owner_t, n_pairs)
 
     score_all()

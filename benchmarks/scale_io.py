@@ -14,7 +14,7 @@ ru_maxrss; extra = peak minus the RSS once the stage's inputs were built):
   listing, per-name descriptor reads, one dense float32 similarity, self/negative masking,
   topk, write), with the ratio ours / hloc;
 - reading the keypoints and matches of the matched pairs for labels
-  (`features.read_keypoints` + `matching.read_matches_flat`, as `ground_truth.score_pairs`);
+  (`io.read_keypoints` + `io.read_matches_flat`, as `ground_truth.score_pairs`);
 - side information: `side_info.load_side_info` of every image;
 - appending N new pairs with `io.H5Appender` to a matches file holding M pairs (M grows with
   the size, N does not): opening it (one pass over its names) and adding; the file keeps its
@@ -46,6 +46,10 @@ import h5py
 import numpy as np
 import torch
 
+from gcsa_hloc import io, pairs_from_gcsa
+from gcsa_hloc.io import (H5Appender, names_to_pair, pairs_to_retrieval, read_keypoints,
+                          read_matches_flat, read_pairs)
+from gcsa_hloc.side_info import DELTA_MAX, load_side_info, write_side_info
 from retrieval_memory import hloc_style
 
 NUM_DB, NUM_QUERIES = 50000, 5000
@@ -83,9 +87,6 @@ def matched_pairs(db: list[str], q: list[str], num: int, first: int = 0) -> list
 
 def build(folder: Path, num_db: int, num_q: int) -> dict:
     """Write global-feats.h5, features.h5, matches.h5 and side.h5 into `folder`."""
-    from gcsa_hloc.io import names_to_pair
-    from gcsa_hloc.side_info import DELTA_MAX, _write_groups
-
     db, q = image_names(num_db, num_q)
     names = db + q
     rng = np.random.default_rng(0)
@@ -135,7 +136,8 @@ def build(folder: Path, num_db: int, num_q: int) -> dict:
         pose = dict(cam_to_world=np.eye(4), heading=np.asarray(0.5)) if i < num_db else {}
         entries[name] = {**camera, **pose, "radio": radio[i % 16], "session": name.split("/")[0],
                          "subsession": name.split("/")[2], "timestamp": i}
-    _write_groups(folder / "side.h5", entries, [f"wifi:{i:05d}" for i in range(RADIO_SOURCES)], 10.0)
+    write_side_info(folder / "side.h5", entries, [f"wifi:{i:05d}" for i in range(RADIO_SOURCES)],
+                    10.0)
     times["side"] = time.perf_counter() - start
     sizes = {p.name: p.stat().st_size for p in folder.glob("*.h5")}
     return dict(times=times, sizes=sizes)
@@ -187,11 +189,6 @@ def hloc_pairs_from_retrieval(descriptors: Path, output: Path, num_matched: int,
 
 def stage(name: str, folder: Path, num_db: int, num_q: int) -> dict:
     """Run one stage on the files in `folder`; its seconds, items and memory."""
-    from gcsa_hloc import io, pairs_from_gcsa
-    from gcsa_hloc.features import read_keypoints
-    from gcsa_hloc.matching import read_matches_flat
-    from gcsa_hloc.side_info import load_side_info
-
     db, q = image_names(num_db, num_q)
     info: dict = {}
     if name in ("list_global", "list_features"):
@@ -230,8 +227,6 @@ def stage(name: str, folder: Path, num_db: int, num_q: int) -> dict:
 
 def append_stage(path: Path, db: list[str], q: list[str]) -> dict:
     """Open an H5Appender on a matches file of M pairs and add NUM_APPEND new ones."""
-    from gcsa_hloc.io import H5Appender, names_to_pair
-
     rng = np.random.default_rng(1)
     candidates = matched_pairs(db, q, 10 * NUM_APPEND // len(q) + 1, first=NUM_MATCHED_PAIRS)
     m0 = rng.integers(-1, NUM_KP, NUM_KP).astype(np.int16)
@@ -275,8 +270,6 @@ def run_worker(what: str, folder: Path, num_db: int, num_q: int) -> dict:
 
 def same_lists(a: Path, b: Path) -> tuple[int, int]:
     """(queries whose lists are identical, queries) between two pairs files."""
-    from gcsa_hloc.io import pairs_to_retrieval, read_pairs
-
     ra, rb = pairs_to_retrieval(read_pairs(a)), pairs_to_retrieval(read_pairs(b))
     return sum(ra[k] == rb.get(k) for k in ra), len(ra)
 

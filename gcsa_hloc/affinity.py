@@ -23,6 +23,7 @@ from torch import Tensor
 
 from .errors import UnknownNameError, UserError, is_number
 from .geometry import camera_heading, fov_overlap_views
+from .side_info import DELTA_MAX
 
 AFFINITIES = ("positional-db", "radio", "radio-db", "heading")
 WITH_QUERY = ("radio", "heading")
@@ -148,8 +149,6 @@ def heading_affinity(heading: Tensor, has_heading: Tensor) -> Tensor:
 
 def apply_radio_dropout(radio: Tensor, p: float, generator: torch.Generator | None = None) -> Tensor:
     """Training augmentation: every observed entry reset to 500 (unseen) with probability p."""
-    from .side_info import DELTA_MAX
-
     if p <= 0:
         return radio
     drop = torch.rand(radio.shape, generator=generator, device=radio.device) < p
@@ -160,8 +159,6 @@ def drop_query_radio(radio: Tensor, p: float, generator: torch.Generator | None 
     """Training augmentation: the whole radio descriptor of each query (column 0 of (B, 1+N, V))
     reset to unseen with probability p, so that a model also learns to rank queries that have
     no measurement at all (per-entry dropout almost never empties a descriptor)."""
-    from .side_info import DELTA_MAX
-
     if p <= 0:
         return radio
     drop = torch.rand(radio.shape[0], generator=generator, device=radio.device) < p
@@ -184,8 +181,6 @@ def batch_affinities(
     Database-only affinities are (B, N, N), with-query ones (B, 1+N, 1+N), in `names` order.
     The dropouts are training augmentations (per radio entry, and per query descriptor).
     """
-    from .side_info import DELTA_MAX
-
     check_names(names)
     conf = {**DEFAULT_CONF, **(conf or {})}
     index = index.to(side.has_pose.device)

@@ -19,10 +19,8 @@ ground-truth images.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -30,17 +28,18 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import logger
-from .errors import (MissingInputError, UnknownNameError, UserError, command, existing_file,
-                     output_file, positive)
+from . import logger, report
+from .errors import UnknownNameError, UserError, command, existing_file, output_file, positive
 from .geometry import rotation_error_deg
-from .io import FormatError, atomic_path, list_h5_names, read_global_descriptors, read_npz
+from .io import read_results
+from .labels import Split, Table, load_table
+from .model import read_checkpoint
+from .rerank import LEARNED, RERANKERS, get_reranker
 
 MAP_KS = (1, 5, 10, 20)
 RECALL_KS = (5, 10, 20)
 METRIC_NAMES = tuple(f"mAP@{k}" for k in MAP_KS) + tuple(f"Recall@{k}" for k in RECALL_KS)
-POSE_THRESHOLDS = ((1.0, 0.1), (5.0, 1.0))
-LABEL_KEYS = ("topk", "labels", "query_names", "db_names")
+POSE_THRESHOLDS = {"1deg_10cm": (1.0, 0.1), "5deg_1m": (5.0, 1.0)}  # name: (deg, m)
 
 
 def retrieval_metrics(
@@ -108,14 +107,14 @@ def pose_errors(
 def pose_recall(
     rot_deg: np.ndarray,
     trans_m: np.ndarray,
-    thresholds: Sequence[tuple[float, float]] = POSE_THRESHOLDS,
+    thresholds: Mapping[str, tuple[float, float]] = POSE_THRESHOLDS,
 ) -> dict[str, float]:
-    """Share of poses with rotation error < deg and translation error < m, per threshold."""
+    """Share of poses with rotation error < deg and translation error < m, per threshold name
+    of `thresholds` (name -> (deg, m))."""
     rot_deg, trans_m = np.asarray(rot_deg, float), np.asarray(trans_m, float)
     return {
-        f"({deg:g}deg, {m:g}m)": float(np.mean((rot_deg < deg) & (trans_m < m)))
-        if len(rot_deg) else float("nan")
-        for deg, m in thresholds
+        name: float(np.mean((rot_deg < deg) & (trans_m < m))) if len(rot_deg) else float("nan")
+        for name, (deg, m) in thresholds.items()
     }
 
 
@@ -155,127 +154,6 @@ def ranked_relevance(retrieval: Mapping[str, Sequence[str]], labels: Mapping[str
     return rel, labels["num_pos"]
 
 
-def load_labels(path: Path | str) -> dict[str, np.ndarray]:
-    """Read and check a ground-truth .npz (topk, labels, num_pos, query_names, db_names);
-    user errors naming the file."""
-    path = Path(path)
-    out = read_npz(path, "ground-truth file")
-    missing = [k for k in LABEL_KEYS if k not in out]
-    if missing:
-        raise FormatError(f"Ground-truth file {path} lacks the arrays {missing}.")
-    topk, labels = out["topk"], out["labels"]
-    q, m = len(out["query_names"]), len(out["db_names"])
-    if topk.dtype.kind not in "iu" or labels.dtype.kind not in "biu":
-        raise FormatError(f"{path}: topk ({topk.dtype}) and labels ({labels.dtype}) must be "
-                          "integer / boolean arrays.")
-    if topk.ndim != 2 or labels.shape != topk.shape or len(topk) != q:
-        raise FormatError(
-            f"{path}: topk {topk.shape} and labels {labels.shape} must both be (Q, N) with "
-            f"Q = {q} query names."
-        )
-    if topk.size and (topk.min() < 0 or topk.max() >= m):
-        raise FormatError(f"{path}: topk holds indices outside [0, {m}) of db_names.")
-    out["labels"] = labels.astype(bool)
-    out["topk"] = topk.astype(np.int64)
-    if "num_pos" not in out:
-        out["num_pos"] = out["labels"].sum(1)
-    elif out["num_pos"].shape != (q,):
-        raise FormatError(f"{path}: num_pos has shape {out['num_pos'].shape}, expected ({q},).")
-    out["query_names"] = out["query_names"].astype(str)
-    out["db_names"] = out["db_names"].astype(str)
-    return out
-
-
-@dataclass
-class Split:
-    """A labelled split as rows of a `Table`: queries, their candidates in initial order."""
-
-    path: str
-    query: torch.Tensor       # (Q,) long
-    candidates: torch.Tensor  # (Q, N) long
-    labels: torch.Tensor      # (Q, N) bool
-    num_pos: torch.Tensor     # (Q,) long, relevant images in the whole database
-
-    @staticmethod
-    def concat(splits: Sequence["Split"]) -> "Split":
-        """All queries of `splits` in one split, candidates cut to the shortest list."""
-        n = min(s.candidates.shape[1] for s in splits)
-        return Split(
-            " + ".join(s.path for s in splits),
-            torch.cat([s.query for s in splits]),
-            torch.cat([s.candidates[:, :n] for s in splits]),
-            torch.cat([s.labels[:, :n] for s in splits]),
-            torch.cat([s.num_pos for s in splits]),
-        )
-
-
-@dataclass
-class Table:
-    """Every image of some splits: names (sorted), descriptors (M, D), side information."""
-
-    names: list[str]
-    desc: torch.Tensor
-    side: Any = None  # gcsa_hloc.side_info.SideInfo, rows aligned with names
-
-
-def _to_device(side: Any, device: torch.device | str) -> Any:
-    changes = {
-        f.name: getattr(side, f.name).to(device)
-        for f in dataclasses.fields(side)
-        if isinstance(getattr(side, f.name), torch.Tensor)
-    }
-    return dataclasses.replace(side, **changes)
-
-
-def load_table(
-    gt_paths: Sequence[Path | str],
-    global_descriptors: Sequence[Path | str],
-    side_info: Path | str | None = None,
-    device: torch.device | str = "cpu",
-) -> tuple[Table, list[Split]]:
-    """Load labelled splits with the descriptors (and side info) of all their images.
-
-    Raises an UnknownNameError (a ValueError) naming the ground-truth file if it names images
-    that the descriptor files lack.
-    """
-    gts = [load_labels(p) for p in gt_paths]
-    if isinstance(global_descriptors, (str, Path)):
-        global_descriptors = [global_descriptors]
-    available = set()
-    for p in global_descriptors:
-        if not Path(p).exists():
-            raise MissingInputError(f"Global descriptor file {p} does not exist.")
-        available.update(list_h5_names(p))
-    for path, gt in zip(gt_paths, gts):
-        used = np.union1d(gt["query_names"], gt["db_names"])
-        missing = used[~np.isin(used, list(available))]
-        if len(missing):
-            raise UnknownNameError(
-                f"The labels {path} name {len(missing)} image(s) missing from the global "
-                f"descriptors {[str(p) for p in global_descriptors]}, e.g. {missing[:3].tolist()}:"
-                " labels and descriptors come from different image lists."
-            )
-    names = np.unique(np.concatenate([np.union1d(g["query_names"], g["db_names"]) for g in gts]))
-    _, desc = read_global_descriptors(global_descriptors, names.tolist())
-    side = None
-    if side_info is not None:
-        from .side_info import load_side_info
-
-        side = _to_device(load_side_info(Path(side_info), names.tolist()), device)
-    splits = []
-    for path, gt in zip(gt_paths, gts):
-        db_rows = np.searchsorted(names, gt["db_names"])
-        splits.append(Split(
-            str(path),
-            torch.from_numpy(np.searchsorted(names, gt["query_names"])).to(device),
-            torch.from_numpy(db_rows[gt["topk"]]).to(device),
-            torch.from_numpy(gt["labels"]).to(device),
-            torch.from_numpy(gt["num_pos"].astype(np.int64)).to(device),
-        ))
-    table = Table(names.tolist(), torch.from_numpy(desc).to(device), side)
-    return table, splits
-
-
 @torch.no_grad()
 def compare(
     table: Table, split: Split, rerankers: Mapping[str, Any], batch_size: int = 64
@@ -306,43 +184,6 @@ def compare(
     return results
 
 
-def format_table(results: Mapping[str, Mapping[str, float]]) -> str:
-    """The paper's table: mAP@1/5/10/20 and Recall@5/10/20 in percent, one row per method."""
-    width = max([len("Method"), *map(len, results)])
-    head = f"{'Method':<{width}} | " + " ".join(f"{m:>9}" for m in METRIC_NAMES) + " | ms/query"
-    lines = [head, "-" * len(head)]
-    for label, m in results.items():
-        values = " ".join(f"{100 * m[k]:9.1f}" for k in METRIC_NAMES)
-        lines.append(f"{label:<{width}} | {values} | {m.get('ms_per_query', float('nan')):8.2f}")
-    return "\n".join(lines)
-
-
-def plot(results: Mapping[str, Mapping[str, float]], path: Path, title: str = "") -> None:
-    """Grouped bar chart of the metrics (percent) per method, written atomically as PNG."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(11, 4.5))
-    width = 0.8 / max(len(results), 1)
-    x = np.arange(len(METRIC_NAMES))
-    for i, (label, m) in enumerate(results.items()):
-        ax.bar(x + (i - (len(results) - 1) / 2) * width, [100 * m[k] for k in METRIC_NAMES],
-               width, label=label)
-    ax.set_xticks(x, METRIC_NAMES)
-    ax.set_ylabel("%")
-    ax.set_ylim(0, 100)
-    ax.set_title(title)
-    ax.legend(fontsize="small", ncol=min(len(results), 6), loc="upper center",
-              bbox_to_anchor=(0.5, -0.08), frameon=False)
-    ax.grid(axis="y", alpha=0.3)
-    fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    plt.close(fig)
-
-
 def main(
     gt: Sequence[Path],
     global_descriptors: Sequence[Path],
@@ -360,9 +201,6 @@ def main(
     `checkpoints`: table label -> checkpoint of a learned one (its "reranker" entry, default
     gcsa, picks the class); `confs`: registry name -> conf overrides.
     """
-    from .model import read_checkpoint
-    from .rerank import LEARNED, RERANKERS, get_reranker
-
     output = Path(output)
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     if rerankers is None:
@@ -388,22 +226,19 @@ def main(
     for model in models.values():
         model.check(int(table.desc.shape[1]), int(split.candidates.shape[1]))
     results = compare(table, split, models, batch_size)
-    print(format_table(results))
-    report = {"split": split.path, "num_queries": len(split.query),
-              "num_candidates": int(split.candidates.shape[1]), "results": results}
-    with atomic_path(output) as tmp:
-        tmp.write_text(json.dumps(report, indent=2))
-    plot(results, output.with_suffix(".png"), Path(split.path).name)
+    print(report.retrieval_table(results, METRIC_NAMES))
+    summary = {"split": split.path, "num_queries": len(split.query),
+               "num_candidates": int(split.candidates.shape[1]), "results": results}
+    report.write_json(output, summary)
+    report.plot_retrieval(output.with_suffix(".png"), results, METRIC_NAMES, Path(split.path).name)
     logger.info(f"Wrote {output} and {output.with_suffix('.png')}.")
-    return report
+    return summary
 
 
 def evaluate_poses(results: Path, poses_gt: Path, output: Path | None = None) -> dict:
     """Pose recall (`POSE_THRESHOLDS`) of an hloc results file against ground truth in the same
     format; prints it and writes it as JSON to `output` if given. A results file without any
     pose, or naming none of the ground-truth images, is refused (module docstring)."""
-    from .localize import read_results
-
     gt = read_results(poses_gt)
     if not gt:
         raise UserError(f"The ground truth {poses_gt} holds no pose: nothing to evaluate on.")
@@ -417,14 +252,14 @@ def evaluate_poses(results: Path, poses_gt: Path, output: Path | None = None) ->
         raise UnknownNameError(f"The results file {results} names none of the {len(gt)} "
                                f"images of the ground truth {poses_gt}, e.g. {list(est)[:3]}")
     recall = pose_recall(*pose_errors(est, gt))
-    report = {"results": str(results), "ground_truth": str(poses_gt), "num_queries": len(gt),
-              "num_estimated": len(known), "recall": recall}
-    print(f"{len(known)} of {len(gt)} queries estimated; recall "
-          + ", ".join(f"{k}: {100 * v:.1f}%" for k, v in recall.items()))
+    summary = {"results": str(results), "ground_truth": str(poses_gt), "num_queries": len(gt),
+               "num_estimated": len(known), "recall": recall}
+    print(f"{len(known)} of {len(gt)} queries estimated; recall " + ", ".join(
+        f"({deg:g}deg, {m:g}m): {100 * recall[name]:.1f}%"
+        for name, (deg, m) in POSE_THRESHOLDS.items()))
     if output is not None:
-        with atomic_path(output) as tmp:
-            tmp.write_text(json.dumps(report, indent=2))
-    return report
+        report.write_json(output, summary)
+    return summary
 
 
 def _key_value(text: str) -> tuple[str, str]:
@@ -486,8 +321,6 @@ def cli(argv: Sequence[str] | None = None) -> dict:
     if not args.gt or not args.global_descriptors or args.output is None:
         parser.error("give --gt, --global_descriptors and --output (or --results and "
                      "--poses_gt)")
-    from .rerank import RERANKERS
-
     positive("--batch_size", args.batch_size)
     device = _device(args.device)
     for flag, paths in (("--gt", args.gt), ("--global_descriptors", args.global_descriptors),

@@ -24,11 +24,11 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from . import logger
-from .errors import (MissingInputError, UnknownNameError, UserError, command, existing_dir,
-                     existing_file, output_dir, output_file, positive)
-from .features import check_known_conf, hloc_module, read_features
-from .io import (FormatError, H5Appender, atomic_path, check_h5_output, list_h5_names, opened_h5,
-                 output_path, read_npz)
+from .backends import check_known_conf, hloc_module
+from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, command,
+                     existing_dir, existing_file, output_dir, output_file, positive)
+from .io import (H5Appender, atomic_path, check_h5_output, list_h5_names, opened_h5, output_path,
+                 read_features, read_npz)
 from .retrieval import parse_names
 
 confs = {

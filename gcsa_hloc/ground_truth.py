@@ -3,7 +3,8 @@
 For each (query, candidate) pair with known poses, every match gets its squared Sampson error
 eps^2 (pixels^2) under the true relative pose, F = K1^-T [t]x R K0^-1; the pair's score is
 S = sum_i (tau^2 - min(eps_i^2, tau^2)) with tau^2 = 12, and it is relevant iff S >= 120
-(about 10 inliers). Errors are computed for all matches of all pairs at once (flat arrays).
+(about 10 inliers). Errors are computed for all matches of all pairs at once (flat arrays,
+`geometry.sampson_errors_of_matches`).
 
 Candidates are the top-N database images by global-descriptor similarity
 (`gcsa_hloc.retrieval.topk_similar`):
@@ -39,36 +40,20 @@ from . import logger
 from .capture import Capture, ImageRecord, check_sessions
 from .errors import (UnknownNameError, UserError, command, existing_dir, existing_file,
                      output_file, positive)
-from .features import read_keypoints
-from .geometry import fov_overlap, fundamental_matrix, invert_pose, sampson_error_sq
-from .io import (FormatError, atomic_path, atomic_paths, check_h5_output, list_h5_names,
-                 read_global_descriptors, read_model, write_pairs)
+from .geometry import fov_overlap, invert_pose, sampson_errors_of_matches
+from .io import (atomic_path, atomic_paths, check_h5_output, list_h5_names,
+                 read_global_descriptors, read_keypoints, read_matches_flat, read_model,
+                 write_pairs)
 from .matching import check_conf as check_matcher
 from .matching import confs as matcher_confs
 from .matching import main as match
-from .matching import read_matches_flat
 from .retrieval import (InvalidFn, combine_masks, name_mask, subsession_mask, subsession_of_name,
                         topk_similar)
 
 TAU2 = 12.0  # squared Sampson error cap, pixels^2
 MIN_SCORE = 120.0  # relevance threshold on S
-PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 VAL_SESSIONS = ("query_val_phone", "query_val_hololens")
 EXCLUDE_FRAMES = 10  # reference-model labels: same-sequence candidates within this many frames
-
-
-def ideal_pixels(camera: pycolmap.Camera, keypoints: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """K (3, 3) and the keypoints (hloc convention, (N, 2)) as undistorted COLMAP pixels for K.
-
-    hloc keypoints are shifted by +0.5 to COLMAP's convention, the one of the intrinsics;
-    distorted models are undistorted through `cam_from_img`.
-    """
-    K = np.asarray(camera.calibration_matrix(), np.float64)
-    x = np.asarray(keypoints, np.float64) + 0.5
-    if camera.model_name not in PINHOLE_MODELS and len(x):
-        n = np.asarray(camera.cam_from_img(x), np.float64)
-        x = n @ K[:2, :2].T + K[:2, 2]
-    return K, x
 
 
 def match_sampson_errors(
@@ -78,53 +63,15 @@ def match_sampson_errors(
     cameras: Mapping[str, pycolmap.Camera],
     cam_to_world: Mapping[str, np.ndarray],
     min_match_score: float | None = None,
-    chunk: int = 1 << 20,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Squared Sampson errors of all matches of `pairs` under the known poses.
-
-    Returns flat arrays over all matches: pair index (T,), keypoint indices idx0, idx1 (T,)
-    and eps^2 (T,) in pixels^2. `keypoints` is `features.read_keypoints` output.
+    """Squared Sampson errors of all matches of `pairs` in the hloc `matches` file under the
+    known poses: flat pair index (T,), keypoint indices idx0, idx1 (T,) and eps^2 (T,) in
+    pixels^2 (`geometry.sampson_errors_of_matches`). `keypoints` is `io.read_keypoints` output.
     """
     owner, idx0, idx1, _ = read_matches_flat(matches, pairs, min_match_score)
-    if not len(pairs):
-        return owner, idx0, idx1, np.zeros(0)
-    names = sorted({n for p in pairs for n in p})
-    index = {n: i for i, n in enumerate(names)}
-    sizes = np.array([len(keypoints[n][0]) for n in names], np.int64)
-    offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-    Ks, pixels = zip(*(ideal_pixels(cameras[n], keypoints[n][0]) for n in names))
-    pixels = np.concatenate(pixels)
-    a = np.array([index[p[0]] for p in pairs], np.int64)
-    b = np.array([index[p[1]] for p in pairs], np.int64)
-    for idx, side, what in ((idx0, a, 0), (idx1, b, 1)):
-        bad = idx >= sizes[side[owner]]
-        if bad.any():
-            i = int(np.argmax(bad))
-            pair = pairs[owner[i]]
-            raise FormatError(
-                f"Matches of pair {pair} in {matches} reference keypoint {idx[i]} of "
-                f"{pair[what]}, which has only {sizes[side[owner[i]]]} keypoints."
-            )
-    K = np.stack(Ks)
-    T = np.stack([np.asarray(cam_to_world[n], np.float64) for n in names])
-    x0 = pixels[offsets[a[owner]] + idx0]
-    x1 = pixels[offsets[b[owner]] + idx1]
-    eps2 = flat_sampson_errors(K[a], K[b], T[a], T[b], owner, x0, x1, chunk)
+    eps2 = sampson_errors_of_matches(pairs, owner, idx0, idx1, keypoints, cameras, cam_to_world,
+                                     matches)
     return owner, idx0, idx1, eps2
-
-
-def flat_sampson_errors(
-    K0: np.ndarray, K1: np.ndarray, cam0_to_world: np.ndarray, cam1_to_world: np.ndarray,
-    owner: np.ndarray, x0: np.ndarray, x1: np.ndarray, chunk: int = 1 << 20,
-) -> np.ndarray:
-    """eps^2 (T,) of matches x0 <-> x1 (T, 2) (undistorted COLMAP pixels), match t belonging
-    to pair owner[t] whose intrinsics (P, 3, 3) and camera-to-world poses (P, 4, 4) are given."""
-    F = fundamental_matrix(K0, K1, cam0_to_world, cam1_to_world)
-    eps2 = np.empty(len(owner))
-    for s in range(0, len(owner), chunk):
-        e = s + chunk
-        eps2[s:e] = sampson_error_sq(F[owner[s:e]], x0[s:e, None], x1[s:e, None])[:, 0]
-    return eps2
 
 
 def sampson_score(eps2: np.ndarray, owner: np.ndarray, num_pairs: int, tau2: float = TAU2

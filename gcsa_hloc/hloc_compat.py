@@ -13,6 +13,7 @@ from functools import partial
 from types import SimpleNamespace
 
 from . import features, localize, matching, pairs_from_gcsa
+from .triangulation import triangulate
 
 try:
     from hloc import (extract_features, localize_sfm, match_features, pairs_from_retrieval,
@@ -25,7 +26,7 @@ except ImportError:
     HLOC = False
     extract_features = SimpleNamespace(main=features.main, confs=features.confs)
     match_features = SimpleNamespace(main=matching.main, confs=matching.confs)
-    triangulation = SimpleNamespace(main=localize.triangulate)  # verifies with the known poses
+    triangulation = SimpleNamespace(main=triangulate)  # verifies with the known poses
     localize_sfm = SimpleNamespace(main=localize.main)
     pairs_from_retrieval = SimpleNamespace(main=partial(pairs_from_gcsa.main, reranker="none"))
 

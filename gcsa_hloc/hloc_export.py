@@ -29,8 +29,8 @@ import pycolmap
 from . import logger
 from .capture import Capture, check_sessions
 from .errors import UserError, command, existing_dir, output_dir
-from .localize import reconstruction_from_images, write_results
-from .io import atomic_path
+from .io import atomic_path, write_results
+from .triangulation import reconstruction_from_images
 
 QUERY_LIST = "queries/queries_with_intrinsics.txt"
 QUERY_GT = "queries/queries_gt.txt"

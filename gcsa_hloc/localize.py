@@ -1,11 +1,7 @@
-"""Triangulate a map with known poses and localize queries from 2D-3D matches (pycolmap 4.x).
+"""Localize queries from 2D-3D matches against a triangulated map (pycolmap 4.x).
 
-(a) `triangulate`: a COLMAP database holds the keypoints (+0.5, COLMAP's pixel convention)
-    and, per map-map pair, the matches and a two-view geometry with config CALIBRATED whose
-    inliers are the matches with a Sampson error under `max_error` x keypoint uncertainty for
-    the known poses (hloc's UNDEFINED config gives 0 points on pycolmap 4.2.1); then
-    `pycolmap.triangulate_points` with the poses fixed. Two-view tracks are kept (COLMAP drops
-    them by default), which matters for sparse maps.
+(a) The map: `triangulation.triangulate` (known poses fixed); `python -m gcsa_hloc.localize
+    triangulate` runs its command line.
 (b) `localize`: each query keypoint is linked to the 3D points of the db keypoints it matches
     in its retrieved images, never twice to the same point; then
     `pycolmap.estimate_and_refine_absolute_pose` with RANSAC threshold = multiplier x keypoint
@@ -23,27 +19,22 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
-import errno
-import re
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterator, Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import pycolmap
 from tqdm import tqdm
 
-from . import logger
-from .capture import Capture, ImageRecord, camera_from_params, check_sessions, new_camera
-from .errors import (UnknownNameError, UserError, command, existing_dir, existing_file,
-                     output_dir, output_file, positive)
-from .features import read_keypoints
-from .geometry import invert_pose, pose_matrix, pose_to_qvec_tvec
-from .ground_truth import match_sampson_errors
-from .io import FormatError, atomic_path, pairs_to_retrieval, read_model, read_pairs, text_lines
-from .matching import read_matches_flat, unique_pairs
+from . import logger, triangulation
+from .capture import Capture, Trajectories, camera_from_params, check_sessions, write_trajectories
+from .errors import (FormatError, UnknownNameError, UserError, command, existing_dir,
+                     existing_file, output_file, positive)
+from .geometry import invert_pose
+from .io import (pairs_to_retrieval, read_keypoints, read_matches_flat, read_pairs,
+                 text_lines, write_results)
 
 MULTIPLIER_SINGLE = 3.0  # LaMAR pnp_error_multiplier, single images
 MULTIPLIER_RIG = 1.0  # LaMAR pnp_error_multiplier, rigs
@@ -90,161 +81,6 @@ def read_queries_with_intrinsics(path: Path) -> list[Query]:
     if not out:
         raise FormatError(f"{path}: no query (expected lines 'name MODEL W H params...').")
     return out
-
-
-def reconstruction_from_images(records: Sequence[ImageRecord]) -> pycolmap.Reconstruction:
-    """A pycolmap.Reconstruction of posed images (no points), e.g. for hloc triangulation.
-
-    Cameras with identical model, size and parameters are shared; image ids follow `records`.
-    """
-    rec = pycolmap.Reconstruction()
-    camera_ids: dict[tuple, int] = {}
-    for image_id, r in enumerate(records, 1):
-        if r.cam_to_world is None:
-            raise UserError(f"Image {r.name} has no known pose (cam_to_world is None).")
-        cam = r.camera
-        key = (cam.model_name, cam.width, cam.height, tuple(np.asarray(cam.params).tolist()))
-        if key not in camera_ids:
-            camera_ids[key] = len(camera_ids) + 1
-            rec.add_camera_with_trivial_rig(
-                new_camera(cam.model_name, cam.width, cam.height, cam.params, camera_ids[key])
-            )
-        image = pycolmap.Image(name=r.name, camera_id=camera_ids[key], image_id=image_id)
-        cam_from_world = pycolmap.Rigid3d(invert_pose(r.cam_to_world)[:3, :4])
-        rec.add_image_with_trivial_frame(image, cam_from_world)
-    return rec
-
-
-def quiet_colmap() -> None:
-    """Silence COLMAP's per-image INFO lines, which drown the progress bars."""
-    pycolmap.logging.minloglevel = 1
-
-
-def load_model(reference: pycolmap.Reconstruction | Path) -> pycolmap.Reconstruction:
-    """A COLMAP model: `reference` itself, or read from its folder (`io.read_model`: user
-    errors naming the folder)."""
-    if isinstance(reference, pycolmap.Reconstruction):
-        return reference
-    return read_model(reference)
-
-
-def check_sfm_dir(flag: str, path: Path, inputs: Sequence[Path] = ()) -> None:
-    """Refuse an output model folder that is a file, holds one of `inputs`, or is an existing
-    non-empty folder that is not a triangulation output: it is replaced as a whole."""
-    path = Path(path)
-    output_dir(flag, path)
-    for other in inputs:
-        if other is not None and path.resolve() in (Path(other).resolve(),
-                                                    *Path(other).resolve().parents):
-            raise UserError(f"{flag}: {path} holds the input {other}; writing it would "
-                            "replace it.")
-    if path.is_dir() and any(path.iterdir()) and not (path / "database.db").exists():
-        raise UserError(f"{flag}: {path} is a folder that is not a triangulation output "
-                        "(no database.db); it would be replaced as a whole. Give a new folder.")
-
-
-@contextlib.contextmanager
-def colmap_writes(path: Path) -> Iterator[None]:
-    """pycolmap reports a write that the disk refuses as a RuntimeError (SQLite's "disk I/O
-    error"): make it the OSError it is, naming `path`, so that it ends in one line."""
-    try:
-        yield
-    except RuntimeError as err:
-        text = str(err).strip()
-        if not re.search(r"I/O error|disk|write|space", text, re.IGNORECASE):
-            raise
-        raise OSError(errno.EIO, f"COLMAP could not write (is the disk full?): "
-                      f"{text.splitlines()[0] if text else 'RuntimeError'}", str(path)) from err
-
-
-def _write_database(
-    path: Path, rec: pycolmap.Reconstruction, keypoints: Mapping[str, tuple[np.ndarray, float]],
-    pairs: Sequence[tuple[str, str]], owner: np.ndarray, idx0: np.ndarray, idx1: np.ndarray,
-    inliers: np.ndarray,
-) -> None:
-    """COLMAP database of the model's rigs/cameras/frames/images (ids kept), keypoints +0.5,
-    matches and CALIBRATED two-view geometries holding the verified matches."""
-    name_to_id = {im.name: im.image_id for im in rec.images.values()}
-    with pycolmap.Database.open(path) as db:
-        for rig in rec.rigs.values():
-            db.write_rig(rig, use_rig_id=True)
-        for camera in rec.cameras.values():
-            db.write_camera(camera, use_camera_id=True)
-        for frame in rec.frames.values():
-            db.write_frame(frame, use_frame_id=True)
-        for image in rec.images.values():
-            db.write_image(image, use_image_id=True)
-            kp = keypoints.get(image.name, (np.zeros((0, 2)), 1.0))[0]
-            db.write_keypoints(image.image_id, (kp + 0.5).astype(np.float32))
-        bounds = np.searchsorted(owner, np.arange(len(pairs) + 1))
-        for i, (a, b) in enumerate(pairs):
-            s, e = bounds[i], bounds[i + 1]
-            m = np.stack([idx0[s:e], idx1[s:e]], 1)
-            ok = inliers[s:e]
-            ia, ib = name_to_id[a], name_to_id[b]
-            if ia > ib:
-                ia, ib, m = ib, ia, m[:, ::-1]
-            m = np.ascontiguousarray(m, np.uint32)
-            db.write_matches(ia, ib, m)
-            db.write_two_view_geometry(ia, ib, pycolmap.TwoViewGeometry(
-                config=pycolmap.TwoViewGeometryConfiguration.CALIBRATED,
-                inlier_matches=np.ascontiguousarray(m[ok])))
-
-
-def triangulate(
-    sfm_dir: Path,
-    reference: pycolmap.Reconstruction | Path,
-    image_dir: Path,
-    pairs: Path,
-    features: Path,
-    matches: Path,
-    max_error: float = 4.0,
-    min_match_score: float | None = None,
-    options: dict | None = None,
-    seed: int = 0,
-) -> pycolmap.Reconstruction:
-    """Triangulate the matches of map-map `pairs` with the reference poses fixed.
-
-    `reference` holds the posed images (e.g. `capture.reconstruction_from_images`); the result
-    (database.db and the model) is written to `sfm_dir` as a whole or not at all. A match is
-    an inlier if its Sampson error is below `max_error` x the larger keypoint uncertainty of
-    the pair. `options` override fields of pycolmap.IncrementalPipelineOptions. COLMAP's
-    triangulation RANSAC is seeded with `seed` (its default, -1, draws a new seed every run).
-    """
-    sfm_dir = Path(sfm_dir)
-    check_sfm_dir("sfm_dir", sfm_dir, [pairs, features, matches])
-    rec = load_model(reference)
-    images = {im.name: im for im in rec.images.values()}
-    pair_list = unique_pairs(read_pairs(pairs))
-    unknown = sorted({n for p in pair_list for n in p} - set(images))
-    if unknown:
-        raise UnknownNameError(f"{len(unknown)} image(s) of {pairs} are not in the reference "
-                               f"model, e.g. {unknown[:3]}")
-    pair_list = [p for p in pair_list if p[0] != p[1]]
-    names = sorted({n for p in pair_list for n in p})
-    keypoints = read_keypoints(features, names)
-    cameras = {n: rec.cameras[images[n].camera_id] for n in names}
-    cam_to_world = {n: invert_pose(np.vstack([images[n].cam_from_world().matrix(), [0, 0, 0, 1]]))
-                    for n in names}
-    owner, idx0, idx1, eps2 = match_sampson_errors(pair_list, matches, keypoints, cameras,
-                                                   cam_to_world, min_match_score)
-    unc = np.array([max(keypoints[a][1], keypoints[b][1]) for a, b in pair_list])
-    inliers = eps2 <= (max_error * unc[owner]) ** 2
-    logger.info("Geometric verification: %d of %d matches of %d pairs are inliers.",
-                int(inliers.sum()), len(inliers), len(pair_list))
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.triangulation.ignore_two_view_tracks = False
-    opts.random_seed = opts.triangulation.random_seed = seed
-    for key, value in (options or {}).items():
-        setattr(opts, key, value)
-    with atomic_path(sfm_dir) as tmp, colmap_writes(sfm_dir):
-        tmp.mkdir()
-        _write_database(tmp / "database.db", rec, keypoints, pair_list, owner, idx0, idx1,
-                        inliers)
-        result = pycolmap.triangulate_points(pycolmap.Reconstruction(rec), tmp / "database.db",
-                                             Path(image_dir), tmp, options=opts)
-    logger.info("Triangulated %d points in %s.", result.num_points3D(), sfm_dir)
-    return result
 
 
 def point3D_ids(image: pycolmap.Image) -> np.ndarray:
@@ -512,43 +348,6 @@ def localize(
     return results
 
 
-def write_results(path: Path, results: Mapping[str, dict]) -> None:
-    """hloc results file: `name qw qx qy qz tx ty tz` (cam_from_world), sorted by name."""
-    lines = []
-    for name in sorted(results):
-        q, t = pose_to_qvec_tvec(invert_pose(results[name]["cam_to_world"]))
-        lines.append(" ".join([name] + [f"{x:.10g}" for x in (*q, *t)]))
-    with atomic_path(path) as tmp:
-        tmp.write_text("\n".join(lines) + ("\n" if lines else ""))
-
-
-def read_results(path: Path) -> dict[str, np.ndarray]:
-    """{name: cam_to_world} from an hloc results file (`name qw qx qy qz tx ty tz`,
-    cam_from_world); FormatError naming file:line. A file without any pose (no query was
-    localized, or emptied) is read as such, with a warning."""
-    poses = {}
-    for lineno, line in text_lines(path):
-        tokens = line.split()
-        if not tokens:
-            continue
-        if len(tokens) != 8:
-            raise FormatError(f"{path}:{lineno}: expected a name and 7 numbers, "
-                              f"got {line.rstrip()!r}")
-        try:
-            numbers = np.array(tokens[1:], float)
-        except ValueError:
-            numbers = np.array([np.nan])
-        if not np.isfinite(numbers).all() or not np.linalg.norm(numbers[:4]) > 0:
-            raise FormatError(f"{path}:{lineno}: expected a non-zero quaternion and a "
-                              f"translation, 7 finite numbers, got {line.rstrip()!r}")
-        poses[tokens[0]] = invert_pose(pose_matrix(numbers[:4] / np.linalg.norm(numbers[:4]),
-                                                   numbers[4:]))
-    if not poses:
-        logger.warning("The results file %s holds no pose: no query of it counts as localized.",
-                       path)
-    return poses
-
-
 def lamar_poses(results: Mapping[str, dict], queries: Sequence[Query]
                 ) -> dict[tuple[int, str], np.ndarray]:
     """{(timestamp, device_id): device-to-world} for LaMAR: cameras as they are, rigs from the
@@ -571,13 +370,9 @@ def lamar_poses(results: Mapping[str, dict], queries: Sequence[Query]
 
 
 def write_lamar_poses(path: Path, poses: Mapping[tuple[int, str], np.ndarray]) -> None:
-    """LaMAR trajectories file `timestamp, device_id, qw, qx, qy, qz, tx, ty, tz`."""
-    lines = ["# timestamp, device_id, qw, qx, qy, qz, tx, ty, tz"]
-    for ts, device in sorted(poses):
-        q, t = pose_to_qvec_tvec(poses[(ts, device)])
-        lines.append(", ".join([str(ts), device] + [f"{x:.10g}" for x in (*q, *t)]))
-    with atomic_path(path) as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
+    """LaMAR trajectories file `timestamp, device_id, qw, qx, qy, qz, tx, ty, tz`, sorted by key,
+    written by capture's trajectories writer."""
+    write_trajectories(path, Trajectories.from_rows((*key, poses[key]) for key in sorted(poses)))
 
 
 def write_session_poses(prefix: Path, results: Mapping[str, dict], queries: Sequence[Query]
@@ -620,7 +415,7 @@ def main(
     inputs = [retrieval, features, matches, queries if isinstance(queries, (str, Path)) else None]
     output_file("results", results, inputs)
     output_file("lamar_output", lamar_output, inputs + [results])
-    rec = load_model(reference_sfm)
+    rec = triangulation.load_model(reference_sfm)
     if not rec.num_images():
         raise UserError(f"The reference model {reference_sfm} has no image.")
     if isinstance(queries, (str, Path)):
@@ -643,14 +438,8 @@ def parser() -> argparse.ArgumentParser:
     """The command line of `python -m gcsa_hloc.localize` (subcommands triangulate, localize)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
-    tri = sub.add_parser("triangulate", help="triangulate the map of a LaMAR scene")
-    tri.add_argument("--scene", type=Path, required=True, help="folder holding sessions/")
-    tri.add_argument("--map_session", default="map")
-    tri.add_argument("--sfm_dir", type=Path, required=True)
-    tri.add_argument("--pairs", type=Path, required=True)
-    tri.add_argument("--features", type=Path, required=True)
-    tri.add_argument("--matches", type=Path, required=True)
-    tri.add_argument("--max_error", type=float, default=4.0)
+    triangulation.add_arguments(sub.add_parser("triangulate",
+                                                help="triangulate the map of a LaMAR scene"))
     loc = sub.add_parser("localize", help="localize queries against a triangulated map")
     loc.add_argument("--reference_sfm", type=Path, required=True)
     loc.add_argument("--queries", type=Path, help="hloc query list with intrinsics")
@@ -678,23 +467,11 @@ def cli(argv: Sequence[str] | None = None) -> Path | pycolmap.Reconstruction:
     Flags, paths, sessions and the model are checked before any work."""
     p = parser()
     args = p.parse_args(argv)
-    inputs = [args.pairs if args.command == "triangulate" else args.retrieval, args.features,
-              args.matches]
-    for flag, path in zip(("--pairs" if args.command == "triangulate" else "--retrieval",
-                           "--features", "--matches"), inputs):
-        existing_file(flag, path)
     if args.command == "triangulate":
-        positive("--max_error", args.max_error)
-        existing_dir("--scene", args.scene)
-        check_sfm_dir("--sfm_dir", args.sfm_dir, [*inputs, args.scene])
-        cap = Capture(args.scene)
-        check_sessions(cap, [args.map_session], "--map_session")
-        records = [r for r in cap.session(args.map_session).images() if r.cam_to_world is not None]
-        if not records:
-            raise UserError(f"--map_session: the session {args.map_session} of {args.scene} has "
-                            "no image with a known pose.")
-        return triangulate(args.sfm_dir, reconstruction_from_images(records), cap.sessions_dir,
-                           args.pairs, args.features, args.matches, args.max_error)
+        return triangulation.run(args)
+    inputs = [args.retrieval, args.features, args.matches]
+    for flag, path in zip(("--retrieval", "--features", "--matches"), inputs):
+        existing_file(flag, path)
     if (args.queries is None) == (args.scene is None):
         p.error("give either --queries or --scene with --query_sessions")
     if args.scene is not None and not args.query_sessions:

@@ -27,11 +27,11 @@ import torch
 from tqdm import tqdm
 
 from . import logger
-from .errors import (MissingInputError, UnknownNameError, UserError, command, existing_file,
-                     output_dir)
-from .features import check_known_conf, device, hloc_module, lightglue_module, read_features
-from .io import (FormatError, H5Appender, check_h5_output, list_h5_names, names_to_pair,
-                 names_to_pair_old, opened_h5, read_matches, read_pairs)
+from .backends import check_known_conf, device, hloc_module, lightglue_module
+from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, command,
+                     existing_file, output_dir)
+from .io import (H5Appender, check_h5_output, list_h5_names, names_to_pair, names_to_pair_old,
+                 opened_h5, read_features, read_pairs, unique_pairs)
 
 confs = {
     "aliked+lightglue": {
@@ -106,17 +106,6 @@ class FeatureCache:
         if len(self.cache) > self.maxsize:
             self.cache.popitem(last=False)
         return out
-
-
-def unique_pairs(pairs: Sequence[tuple[str, str]]) -> list[tuple[str, str]]:
-    """Pairs with (a, b) / (b, a) duplicates removed, first orientation kept, in order."""
-    seen, out = set(), []
-    for a, b in pairs:
-        key = (a, b) if a <= b else (b, a)
-        if key not in seen:
-            seen.add(key)
-            out.append((a, b))
-    return out
 
 
 def pending_pairs(pairs: Sequence[tuple[str, str]], done: set[str]) -> list[tuple[str, str]]:
@@ -298,30 +287,6 @@ def main(
                                                  "matching_scores0": s0.astype(np.float16)})
     logger.info("Finished matching into %s.", matches)
     return matches
-
-
-def read_matches_flat(matches: Path, pairs: Sequence[tuple[str, str]], min_score: float | None
-                      = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """All matches of `pairs` concatenated: pair index (T,), idx0 (T,), idx1 (T,), scores (T,).
-
-    Orientation follows each pair as given (reversed keys are flipped, as hloc's get_matches).
-    Reads every pair from one open file; UnknownNameError (a KeyError) naming a pair that is
-    missing.
-    """
-    owner, idx0, idx1, scores = [], [], [], []
-    with opened_h5(matches) as fd:
-        for i, (a, b) in enumerate(pairs):
-            m, s = read_matches(fd, a, b)
-            if min_score is not None:
-                m, s = m[s >= min_score], s[s >= min_score]
-            owner.append(np.full(len(m), i, np.int64))
-            idx0.append(m[:, 0])
-            idx1.append(m[:, 1])
-            scores.append(s.astype(np.float32))
-    if not pairs:
-        empty = np.zeros(0, np.int64)
-        return empty, empty, empty, np.zeros(0, np.float32)
-    return tuple(np.concatenate(x) for x in (owner, idx0, idx1, scores))
 
 
 @command

@@ -198,7 +198,7 @@ def main(
     if num_matched > len(db_names):
         logger.warning("num_matched=%d exceeds the database size %d: capped.", num_matched, len(db_names))
         num_matched = len(db_names)
-    num = num_matched if reranker == "none" else min(max(num_candidates, num_matched), len(db_names))
+    num = num_matched if model.keeps_order else min(max(num_candidates, num_matched), len(db_names))
     _, db_desc = read_global_descriptors(db_paths, db_names, listed=listed)
     _, q_desc = read_global_descriptors(descriptors, query_names, listed=listed)
     check_descriptors(db_names, db_desc, "database")
@@ -232,16 +232,15 @@ def main(
         sim, idx = drop_pairs(sim, idx, frustum)
     pairs, pair_scores = [], []
     batches = range(0, len(query_names), conf["batch_size"])
-    for b0 in tqdm(batches, desc=f"re-ranking ({reranker})", disable=reranker == "none"):
+    for b0 in tqdm(batches, desc=f"re-ranking ({reranker})", disable=model.keeps_order):
         rows = slice(b0, b0 + conf["batch_size"])
         cand, valid = idx[rows], idx[rows] >= 0
-        if reranker == "none":
-            order, new_scores = torch.arange(cand.shape[1]).expand_as(cand), sim[rows]
-        else:
-            safe = cand.clamp(min=0)
-            cand_desc = torch.where(valid[..., None], db_t[safe], 0.0)
-            index = torch.cat([q_rows[rows, None], db_rows[safe]], 1)
-            order, new_scores = model.rerank(q_t[rows], cand_desc, side, index)
+        safe = cand.clamp(min=0)
+        cand_desc = torch.where(valid[..., None], db_t[safe], 0.0)
+        index = torch.cat([q_rows[rows, None], db_rows[safe]], 1)
+        order, new_scores = model.rerank(q_t[rows], cand_desc, side, index)
+        if model.keeps_order:  # the retrieval's similarities, bit for bit (hloc's scores)
+            new_scores = sim[rows]
         ranked = cand.gather(1, order)
         for i, (q, r, s) in enumerate(zip(query_names[rows], ranked.tolist(), new_scores.tolist())):
             kept = [(db_names[j], sc) for j, sc in zip(r, s) if j >= 0][:num_matched]

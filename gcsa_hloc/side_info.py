@@ -181,8 +181,12 @@ def radio_descriptors(
     return desc
 
 
-def _write_groups(path: Path, entries: dict[str, dict], vocabulary: list[str], window_s: float) -> None:
-    write_h5(path, lambda fd: _fill_groups(fd, entries, vocabulary, window_s))
+def write_side_info(path: Path | str, entries: dict[str, dict], vocabulary: list[str],
+                    window_s: float) -> Path:
+    """Write a side-information file (layout above) atomically: `entries` maps an image name
+    to its datasets (numpy arrays) and group attributes (other values; None is left out), e.g.
+    `{**pose_entry(T), "radio": desc, "session": ...}`; `vocabulary` names the radio columns."""
+    return write_h5(path, lambda fd: _fill_groups(fd, entries, vocabulary, window_s))
 
 
 def _fill_groups(fd: h5py.File, entries: dict[str, dict], vocabulary: list[str],
@@ -209,7 +213,8 @@ def _camera_entry(camera: pycolmap.Camera) -> dict:
     }
 
 
-def _pose_entry(cam_to_world: np.ndarray | None) -> dict:
+def pose_entry(cam_to_world: np.ndarray | None) -> dict:
+    """The pose datasets of an image entry: cam_to_world and its heading (none if unknown)."""
     if cam_to_world is None:
         return {}
     T = np.asarray(cam_to_world, np.float64)
@@ -263,7 +268,7 @@ def main(
                 if is_query:
                     pose = {"none": None, "prior": r.prior_cam_to_world, "gt": r.cam_to_world}[query_poses]
                 entries[r.name] = {
-                    **_camera_entry(r.camera), **_pose_entry(pose), "radio": desc,
+                    **_camera_entry(r.camera), **pose_entry(pose), "radio": desc,
                     "session": r.session, "subsession": r.subsession, "timestamp": r.timestamp,
                 }
             logger.info(
@@ -277,9 +282,9 @@ def main(
             T = invert_pose(np.vstack([image.cam_from_world().matrix(), [0, 0, 0, 1]]))
             entry = entries.setdefault(image.name, {})
             entry.update(_camera_entry(rec.cameras[image.camera_id]))
-            entry.update(_pose_entry(T))
+            entry.update(pose_entry(T))
         logger.info("Side info: %d database poses from %s.", rec.num_reg_images(), db_model)
-    _write_groups(Path(output), entries, vocabulary, window_s)
+    write_side_info(output, entries, vocabulary, window_s)
     logger.info("Wrote side information of %d images (%d radio sources) to %s.",
                 len(entries), len(vocabulary), output)
     return Path(output)

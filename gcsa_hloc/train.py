@@ -19,8 +19,10 @@ conf or data trains anew (`--resume` makes that an error). Every epoch reseeds t
 rank) and the sampler shuffles from (seed, epoch), so a resumed run ends in the same state as
 an uninterrupted one without storing RNG states.
 
+The conf is a flat dict (`train_conf.CONFS`, one flag per entry, stored as such in every
+checkpoint); `main` resolves it once into a typed `train_conf.TrainConf` and passes that down.
 Every conf entry, path and file is checked before the first model is built (a user error
-names the flag, file or image). An affinity whose side information no labelled image has (the
+names the flag, file or image; `train_inputs`). An affinity whose side information no labelled image has (the
 radio of a scene without WiFi/BT) is dropped with one warning: the model trains on the rest.
 
 Training data: the ground-truth .npz of `gcsa_hloc.ground_truth` for the map (every map image a
@@ -31,17 +33,15 @@ Multi-GPU: run the same command under `torchrun --nproc_per_node G`; `batch_size
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import math
 import os
 import shutil
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
-import numpy as np
 import torch
 import torch.distributed as dist
 from torch import Tensor, nn
@@ -50,55 +50,32 @@ from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
 from . import logger
-from .affinity import AFFINITIES, NEEDS, WITH_QUERY, batch_affinities, check_names
-from .affinity import check_conf as check_affinity_conf
-from .errors import UnknownNameError, UserError, about, command, existing_file, output_dir, positive
-from .evaluate import Split, Table, load_labels, load_table, retrieval_metrics
-from .io import atomic_path, h5_items, opened_h5
+from .affinity import WITH_QUERY, batch_affinities, check_names
+from .errors import UnknownNameError, UserError, about, command, existing_file
+from .evaluate import retrieval_metrics
+from .io import atomic_path
+from .labels import Split, Table, load_table
 from .loss import CSALoss, ap_loss
 from .model import GCSA, read_checkpoint, save_checkpoint
-from .steps import DigestCache
+from .train_conf import CONFS, TrainConf, add_conf_arguments, conf_from_args
+from .train_inputs import (absent_side_information, check_descriptor_conf, check_device,
+                           check_h5_images, check_output, data_identity, labelled_images,
+                           read_labels)
 
-_PAPER = dict(
-    affinities=["positional-db", "radio"],
-    affinity_conf={},  # overrides of affinity.DEFAULT_CONF (FoV radius, ...); LaMAR defaults
-    # stage 1: W alone
-    K1=255, proj_dim=512, input_dropout1=0.2, weight_decay1=0.0, epochs1=10,
-    # stage 2: GNN with W frozen
-    K=127, L=127, output_dim=512, num_heads=8, num_layers=1,
-    input_dropout=0.7, attn_dropout=0.7, radio_dropout=0.7, weight_decay=1e-4, epochs=10,
-    query_radio_dropout=0.0,  # ours: P(a training query loses all its radio), 0 in the paper
-    # both stages
-    lr=1e-4, lr_decay=0.9, batch_size=32, num_bins=20, self_positive=True, amp=True, seed=0,
-    val_batch_size=256,
-    # CSA baseline (--method csa): CSA's temperature and loss weight
-    csa_temperature=2.0, csa_alpha=0.5,
-)
-CONFS: dict[str, dict[str, Any]] = {
-    "lamar": _PAPER,
-    "msls": {
-        **_PAPER, "affinities": ["positional-db", "heading"],
-        "affinity_conf": {"radius": 50.0, "max_dz": None}, "K": 319, "L": 127,
-        "output_dim": 768, "num_heads": 12, "input_dropout": 0.2, "attn_dropout": 0.2,
-        "radio_dropout": 0.0, "weight_decay": 0.0, "epochs": 5,
-    },
-    # The synthetic default on 2 CPU cores. Measured on it (closing note of issue 5): with 360 map
-    # images a learned W (8192 -> 256, 2 M parameters) memorises the map, and as the frozen input
-    # of stage 2 it costs 17 points of query_val mAP@10 (55.1 -> 37.9); so W is the identity here
-    # (proj_dim None: no stage 1) and stage 2 is regularised harder (weight decay 0.05).
-    "cpu": {
-        **_PAPER, "proj_dim": None, "K1": 64, "epochs1": 6,
-        "K": 63, "L": 63, "output_dim": 128, "num_heads": 4,
-        "input_dropout": 0.2, "attn_dropout": 0.2, "radio_dropout": 0.3, "weight_decay": 0.05,
-        "query_radio_dropout": 0.15, "epochs": 12, "lr": 1e-3, "amp": False,
-    },
-    "tiny": {  # tests and smoke runs on the tiny synthetic preset: seconds, not minutes
-        **_PAPER, "K1": 15, "proj_dim": 64, "epochs1": 2,
-        "K": 15, "L": 15, "output_dim": 32, "num_heads": 2,
-        "input_dropout": 0.1, "attn_dropout": 0.1, "radio_dropout": 0.3, "weight_decay": 1e-4,
-        "query_radio_dropout": 0.15, "epochs": 3, "lr": 1e-3, "amp": False,
-    },
-}
+METHODS = ("gcsa", "csa")
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One training stage as `run_stage` trains it: its side affinities (and their dropout),
+    weight decay and number of epochs."""
+
+    name: str
+    affinities: tuple[str, ...]
+    weight_decay: float
+    epochs: int
+    radio_dropout: float = 0.0
+    query_radio_dropout: float = 0.0
 
 
 @dataclass
@@ -126,28 +103,8 @@ def init_distributed(device: str | None = None) -> Dist:
     return Dist(0, 1, torch.device(device or ("cuda" if cuda else "cpu")))
 
 
-def read_labels(path: Path | str, flag: str | None = None) -> dict[str, np.ndarray]:
-    """`evaluate.load_labels`, its user errors naming `flag`."""
-    existing_file(flag or "labels", path)
-    with about(flag):
-        return load_labels(path)
-
-
-def check_device(device: str | None) -> None:
-    """Refuse a --device that torch does not know or this machine lacks."""
-    if device is None:
-        return
-    try:
-        torch.device(device)
-    except RuntimeError:
-        raise UnknownNameError(f"--device: unknown device {device!r} (cpu, cuda, cuda:0, ...).") \
-            from None
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise UserError(f"--device {device}: this machine has no CUDA device.")
-
-
 def fit_to_labels(conf: dict, labels: Path, flag: str | None = None) -> dict:
-    """The training conf with K, K1 and L lowered to what the labelled candidates allow."""
+    """The flat training conf with K, K1 and L lowered to what the labelled candidates allow."""
     available = read_labels(labels, flag)["topk"].shape[1]
     fitted = {**conf, "K1": min(conf["K1"], available), "K": min(conf["K"], available)}
     fitted["L"] = min(conf["L"], fitted["K"])
@@ -231,106 +188,6 @@ def validate(
     return retrieval_metrics(labels.cpu(), split.num_pos.cpu())
 
 
-def _check_descriptor_conf(ckpt: dict, path: Path, descriptor_conf: dict) -> None:
-    found = ckpt.get("descriptor_conf")
-    if ckpt["input_dim"] != descriptor_conf["dim"] or found not in (None, descriptor_conf):
-        raise UserError(
-            f"Checkpoint {path} was trained on descriptors {found or {'dim': ckpt['input_dim']}}, "
-            f"the data are {descriptor_conf}: train on the same global descriptor conf."
-        )
-
-
-COUNTS = ("K1", "K", "L", "output_dim", "num_heads", "epochs", "epochs1", "batch_size",
-          "val_batch_size", "num_bins", "lr", "lr_decay")
-DROPOUTS = ("input_dropout1", "input_dropout", "attn_dropout", "radio_dropout",
-            "query_radio_dropout")
-
-
-def check_conf(conf: dict, method: str) -> None:
-    """Refuse a training conf that cannot train (a UserError naming the flag of the entry)."""
-    if method not in ("gcsa", "csa"):
-        raise UnknownNameError(f"--method: unknown method {method!r}; choose gcsa or csa.")
-    for key in COUNTS:
-        positive(f"--{key}", conf[key])
-    positive("--proj_dim", conf["proj_dim"])
-    positive("--num_layers", conf["num_layers"], zero=True)
-    positive("--weight_decay", conf["weight_decay"], zero=True)
-    positive("--weight_decay1", conf["weight_decay1"], zero=True)
-    for key in DROPOUTS:
-        if not 0 <= conf[key] < 1:
-            raise UserError(f"--{key} must be in [0, 1), not {conf[key]}.")
-    if conf["L"] > conf["K"]:
-        raise UserError(f"--L ({conf['L']}) must be <= --K ({conf['K']}).")
-    if conf["output_dim"] % conf["num_heads"]:
-        raise UserError(f"--output_dim ({conf['output_dim']}) must be divisible by --num_heads "
-                        f"({conf['num_heads']}).")
-    with about("--affinities"):
-        check_names(conf["affinities"])
-    with about("--affinity_conf"):
-        check_affinity_conf(conf["affinity_conf"])
-
-
-def labelled_images(labels: Sequence[dict[str, np.ndarray]]) -> list[str]:
-    """Every query and database image of some ground-truth label sets, sorted."""
-    return np.unique(np.concatenate([np.union1d(g["query_names"], g["db_names"])
-                                     for g in labels])).tolist()
-
-
-def check_h5_images(flag: str, paths: Sequence[Path], names: Sequence[str],
-                    dataset: str | None = None, of: str = "the labels") -> None:
-    """Refuse h5 files (hloc's layout, one group per image) that lack an image of `names`
-    (or its `dataset`), naming the flag, the files and the first missing images."""
-    items: dict[str, set[str]] = {}
-    for path in paths:
-        existing_file(flag, path)
-        with about(flag), opened_h5(path) as fd:
-            items.update(h5_items(fd))
-    missing = [n for n in names if n not in items or (dataset and dataset not in items[n])]
-    if missing:
-        raise UnknownNameError(
-            f"{flag}: {', '.join(map(str, paths))} lacks {f'the {dataset} of ' if dataset else ''}"
-            f"{len(missing)} image(s) of {of}, e.g. {missing[:3]}: do both come from the same "
-            "image list?")
-
-
-def check_output(output: Path, method: str, inputs: dict[str, Sequence[Path | None]]) -> None:
-    """Refuse an --output that is a file or whose checkpoints would replace an input."""
-    output_dir("--output", output)
-    written = [output / f"{method}.pt", *(output / s for s in ("stage1", "stage2", "csa"))]
-    for flag, paths in inputs.items():
-        for path in [p for p in paths if p is not None]:
-            p = Path(path).resolve()
-            if any(p == w.resolve() or w.resolve() in p.parents for w in written):
-                raise UserError(f"--output: training into {output} would replace the input "
-                                f"{flag} {path}; pass another --output.")
-
-
-def absent_side_information(affinities: Sequence[str], side, path: Path) -> list[str]:
-    """The affinities whose side information (pose, radio, heading) no image has, each kind
-    dropped with one warning: an affinity of constants cannot help (a scene without WiFi/BT
-    then trains on positions alone)."""
-    dropped = [a for a in affinities if not bool(getattr(side, f"has_{NEEDS[a][0]}").any())]
-    for need in sorted({NEEDS[a][0] for a in dropped}):
-        what = "radio (WiFi/BT) measurement" if need == "radio" else need
-        logger.warning("%s has no %s for any labelled image: training without the affinities %s.",
-                       path, what, [a for a in dropped if NEEDS[a][0] == need])
-    return dropped
-
-
-def data_identity(train: Path, val: Sequence[Path], global_descriptors: Sequence[Path],
-                  side_info: Path | None, cache: Path) -> dict:
-    """Content digests of the files a training reads (cached in `cache` by file stat), so a
-    checkpoint knows its data and other data means another training."""
-    for path in (train, *val, *global_descriptors, *([side_info] if side_info else [])):
-        existing_file("training input", path)
-    digests = DigestCache(cache)
-    identity = {"train": digests.digest(train), "val": [digests.digest(v) for v in val],
-                "global_descriptors": [digests.digest(g) for g in global_descriptors],
-                "side_info": None if side_info is None else digests.digest(side_info)}
-    digests.save()
-    return identity
-
-
 def _difference(found: dict, expected: dict) -> str:
     """The keys whose values differ between two signatures, for messages."""
     keys = sorted(k for k in set(found) | set(expected) if found.get(k) != expected.get(k))
@@ -362,36 +219,41 @@ def _path_within(path: Path | None, root: Path) -> str | None:
     return str(path.relative_to(root)) if path.is_relative_to(root) else str(path)
 
 
-def run_stage(
-    name: str,
-    objective: Objective,
-    table: Table,
-    train: Split,
-    val: Split,
-    conf: dict,
-    stage_conf: dict,
-    d: Dist,
-    out_dir: Path,
-    extra: dict,
-    overwrite: bool = False,
-    resume: bool = False,
-) -> Path:
+@dataclass
+class Training:
+    """What every stage of one training shares: the resolved conf, the data, the processes,
+    the entries every checkpoint records (`train_conf` among them) and how existing
+    checkpoints are treated."""
+
+    conf: TrainConf
+    table: Table
+    train: Split
+    val: Split
+    d: Dist
+    extra: dict
+    overwrite: bool = False
+    resume: bool = False
+
+
+def run_stage(run: Training, stage: Stage, objective: Objective, out_dir: Path, **extra) -> Path:
     """Train one stage, resuming from out_dir/last.pt if that comes from the same conf and
-    data (else training anew; an error with `resume`); returns out_dir/best.pt."""
+    data (else training anew; an error with `resume`); returns out_dir/best.pt. `extra`:
+    entries of this stage's checkpoints besides those of `run.extra`."""
+    conf, d, name, affinities = run.conf.runtime, run.d, stage.name, stage.affinities
     model: GCSA = objective.model
-    affinities = stage_conf["affinities"]
-    rows = training_rows(train, model.K)
-    loader = make_loader(rows, conf["batch_size"], d, conf["seed"])
+    rows = training_rows(run.train, model.K)
+    loader = make_loader(rows, conf.batch_size, d, conf.seed)
     net = wrap(objective, d)
     params = [p for p in objective.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=conf["lr"], weight_decay=stage_conf["weight_decay"])
-    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, conf["lr_decay"])
-    signature = {"conf": conf, "stage": name, **extra}
+    optimizer = torch.optim.Adam(params, lr=conf.lr, weight_decay=stage.weight_decay)
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, conf.lr_decay)
+    extra = {**run.extra, **extra}
+    signature = {"conf": extra["train_conf"], "stage": name, **extra}
     last, best_path = out_dir / "last.pt", out_dir / "best.pt"
     start, best, best_epoch, history = 0, -math.inf, 0, []
-    ckpt = read_checkpoint(last, d.device) if last.exists() and not overwrite else None
+    ckpt = read_checkpoint(last, d.device) if last.exists() and not run.overwrite else None
     if ckpt is not None and ckpt.get("signature") != signature:
-        if resume:
+        if run.resume:
             raise UserError(
                 f"Cannot resume {name} from {last}: it was trained with another conf or on other "
                 f"data ({_difference(ckpt.get('signature') or {}, signature)}); drop --resume "
@@ -406,18 +268,18 @@ def run_stage(
         scheduler.load_state_dict(ckpt["scheduler"])
         start, best, best_epoch = ckpt["epoch"], ckpt["best_val_map10"], ckpt["best_epoch"]
         history = ckpt["history"]
-        if start < stage_conf["epochs"] and d.rank == 0:
+        if start < stage.epochs and d.rank == 0:
             logger.info(f"Resuming {name} after epoch {start} from {last}.")
-    amp = conf["amp"] and d.device.type == "cuda"
-    for epoch in range(start, stage_conf["epochs"]):
-        torch.manual_seed(conf["seed"] + zlib.crc32(f"{name}/{epoch}/{d.rank}".encode()))
+    amp = conf.amp and d.device.type == "cuda"
+    for epoch in range(start, stage.epochs):
+        torch.manual_seed(conf.seed + zlib.crc32(f"{name}/{epoch}/{d.rank}".encode()))
         loader.sampler.set_epoch(epoch)
         net.train()
         total, steps = torch.zeros((), device=d.device), 0
         for batch in tqdm(loader, desc=f"{name} epoch {epoch + 1}", disable=d.rank != 0):
             desc, affs, labels = batch_inputs(
-                table, train, batch, model.K, affinities, stage_conf.get("radio_dropout", 0.0),
-                conf["affinity_conf"], stage_conf.get("query_radio_dropout", 0.0),
+                run.table, run.train, batch, model.K, affinities, stage.radio_dropout,
+                run.conf.affinity_conf, stage.query_radio_dropout,
             )
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
                 loss = net(desc, affs, labels)
@@ -433,12 +295,12 @@ def run_stage(
             steps += 1
         scheduler.step()
         if d.rank == 0:
-            metrics = validate(model, table, val, affinities, conf["val_batch_size"],
-                               conf["affinity_conf"])
+            metrics = validate(model, run.table, run.val, affinities, conf.val_batch_size,
+                               run.conf.affinity_conf)
             entry = {"epoch": epoch + 1, "loss": float(total) / max(steps, 1), **metrics}
             history.append(entry)
             logger.info(
-                f"{name} epoch {epoch + 1}/{stage_conf['epochs']}: loss {entry['loss']:.4f}, "
+                f"{name} epoch {epoch + 1}/{stage.epochs}: loss {entry['loss']:.4f}, "
                 f"val mAP@10 {100 * metrics['mAP@10']:.2f}"
             )
             info = dict(extra, epoch=epoch + 1, val_map10=metrics["mAP@10"], val_metrics=metrics)
@@ -459,6 +321,51 @@ def run_stage(
     return best_path
 
 
+def train_csa(run: Training, input_dim: int, output: Path) -> Path:
+    """The CSA baseline: one stage on the raw descriptors, no side information, CSA's loss."""
+    s2, rt = run.conf.stage2, run.conf.runtime
+    torch.manual_seed(rt.seed)  # model initialisation
+    model = GCSA.csa(input_dim, s2.output_dim, K=s2.K, L=s2.L, num_layers=s2.num_layers,
+                     num_heads=s2.num_heads, attn_dropout_p=s2.attn_dropout)
+    loss = CSALoss(s2.output_dim, s2.L + 1, run.conf.csa.temperature, run.conf.csa.alpha)
+    stage = Stage("csa", affinities=(), weight_decay=s2.weight_decay, epochs=s2.epochs)
+    return run_stage(run, stage, Objective(model, rt.num_bins, rt.self_positive, loss),
+                     output / "csa")
+
+
+def train_gcsa(run: Training, input_dim: int, output: Path, stage1_checkpoint: Path | None,
+               w_ckpt: dict | None) -> Path:
+    """GCSA: W (stage 1, unless `stage1_checkpoint` gives it or it is the identity), then the
+    affinity projection and the GNN with W frozen (stage 2)."""
+    s1, s2, rt = run.conf.stage1, run.conf.stage2, run.conf.runtime
+    torch.manual_seed(rt.seed)  # model initialisation
+    w_state, proj_dim = {}, input_dim if s1.proj_dim is None else s1.proj_dim
+    if stage1_checkpoint is None and proj_dim == input_dim:
+        logger.info(f"proj_dim = descriptor dim {input_dim}: W is the identity, no stage 1.")
+    elif stage1_checkpoint is None:
+        # zero layers and K1+1 = output_dim: only W has parameters
+        w = GCSA(input_dim, proj_dim, output_dim=s1.K1 + 1, K=s1.K1, L=s1.K1, num_layers=0,
+                 num_heads=1, aff_dim=0, input_dropout_p=s1.input_dropout)
+        stage1 = Stage("stage1", affinities=(), weight_decay=s1.weight_decay, epochs=s1.epochs)
+        stage1_checkpoint = run_stage(run, stage1, Objective(w, rt.num_bins, rt.self_positive),
+                                      output / "stage1")
+    if stage1_checkpoint is not None:  # given (read by main) or trained just now
+        w_ckpt = w_ckpt or read_checkpoint(stage1_checkpoint)
+        proj_dim = w_ckpt["proj_dim"]
+        w_state = {k: v for k, v in w_ckpt["model"].items() if k.startswith("input_proj.")}
+    torch.manual_seed(rt.seed)
+    affinities = run.conf.affinities
+    model = GCSA(input_dim, proj_dim, s2.output_dim, K=s2.K, L=s2.L, num_layers=s2.num_layers,
+                 num_heads=s2.num_heads, aff_dim=affinity_dim(affinities, s2.L),
+                 input_dropout_p=s2.input_dropout, attn_dropout_p=s2.attn_dropout)
+    model.load_state_dict(w_state, strict=False)
+    model.input_proj.requires_grad_(False)
+    stage2 = Stage("stage2", affinities, s2.weight_decay, s2.epochs, s2.radio_dropout,
+                   s2.query_radio_dropout)
+    return run_stage(run, stage2, Objective(model, rt.num_bins, rt.self_positive),
+                     output / "stage2", stage1=_path_within(stage1_checkpoint, output))
+
+
 def main(
     conf: dict,
     train: Path,
@@ -475,14 +382,16 @@ def main(
 ) -> Path:
     """Train GCSA (stage 1 then 2) or CSA into `output`; returns the final checkpoint path.
 
-    The checkpoints record the identity (content digests) of the labels, descriptors and side
-    information: an existing final checkpoint of the same conf and data is returned as it is,
-    an interrupted training of them is resumed, and anything else trains anew (with `resume`:
-    an error instead)."""
-    conf = copy.deepcopy(conf)
+    `conf` is a flat training conf (`train_conf.CONFS`), resolved and validated here once. The
+    checkpoints record it and the identity (content digests) of the labels, descriptors and
+    side information: an existing final checkpoint of the same conf and data is returned as it
+    is, an interrupted training of them is resumed, and anything else trains anew (with
+    `resume`: an error instead)."""
+    if method not in METHODS:
+        raise UnknownNameError(f"--method: unknown method {method!r}; choose gcsa or csa.")
+    conf = TrainConf.from_flat(conf)
     output, val, global_descriptors = Path(output), list(val), list(global_descriptors)
-    check_conf(conf, method)
-    affinities = [] if method == "csa" else list(conf["affinities"])
+    affinities = [] if method == "csa" else list(conf.affinities)
     if affinities and side_info is None:
         raise UserError(f"Affinities {affinities} need --side_info (or pass --affinities without "
                         "names: visual only).")
@@ -505,13 +414,15 @@ def main(
     table, splits = load_table([train, *val], global_descriptors, side_info, d.device)
     if affinities:
         dropped = absent_side_information(affinities, table.side, side_info)
-        affinities = conf["affinities"] = [a for a in affinities if a not in dropped]
+        affinities = [a for a in affinities if a not in dropped]
+        conf = replace(conf, affinities=tuple(affinities))
         side_info = side_info if affinities else None
     train_split, val_split = splits[0], Split.concat(splits[1:])
     descriptor_conf = {**(descriptor_conf or {}), "dim": int(table.desc.shape[1])}
     if w_ckpt is not None:
-        _check_descriptor_conf(w_ckpt, Path(stage1_checkpoint), descriptor_conf)
-    need = max(conf["K"], conf["K1"] if method == "gcsa" else 0)
+        check_descriptor_conf(w_ckpt, Path(stage1_checkpoint), descriptor_conf)
+    s1, s2 = conf.stage1, conf.stage2
+    need = max(s2.K, s1.K1 if method == "gcsa" else 0)
     if not (val_split.num_pos > 0).any():
         raise UserError(f"No query of {val_split.path} has a relevant image: nothing to validate.")
     for s in (train_split, val_split):
@@ -520,22 +431,24 @@ def main(
                 f"{s.path} has {s.candidates.shape[1]} candidates per query, the conf needs "
                 f"K = {need}: lower --K/--K1 or label more candidates."
             )
-    stage1_runs = method == "gcsa" and stage1_checkpoint is None and conf["proj_dim"] not in (
+    stage1_runs = method == "gcsa" and stage1_checkpoint is None and s1.proj_dim not in (
         None, descriptor_conf["dim"])
-    for K in {conf["K"], *([conf["K1"]] if stage1_runs else [])}:
+    for K in {s2.K, *([s1.K1] if stage1_runs else [])}:
         training_rows(train_split, K)
-    if conf["batch_size"] % d.world:
-        raise UserError(f"--batch_size {conf['batch_size']} is not divisible by {d.world} "
+    if conf.runtime.batch_size % d.world:
+        raise UserError(f"--batch_size {conf.runtime.batch_size} is not divisible by {d.world} "
                         "processes.")
     identity = data_identity(train, val, global_descriptors, side_info, output / ".digests.json")
+    stored = conf.flat()  # what every checkpoint records as its train_conf
     extra = dict(descriptor_conf=descriptor_conf, reranker=method,
-                 affinity_conf=conf["affinity_conf"] if affinities else {}, data_identity=identity)
+                 affinity_conf=stored["affinity_conf"] if affinities else {},
+                 data_identity=identity, train_conf=stored)
     if d.rank == 0:
         base = retrieval_metrics(val_split.labels.cpu(), val_split.num_pos.cpu())
         logger.info(f"{val_split.path}: val mAP@10 without re-ranking {100 * base['mAP@10']:.2f}")
     if final.exists() and not overwrite:
         ckpt = read_checkpoint(final)
-        if (ckpt.get("train_conf") == conf and ckpt.get("descriptor_conf") == descriptor_conf
+        if (ckpt.get("train_conf") == stored and ckpt.get("descriptor_conf") == descriptor_conf
                 and ckpt.get("data_identity") == identity):
             logger.info(f"{final} exists with the same conf and data; nothing to do.")
             return final
@@ -543,48 +456,11 @@ def main(
             raise UserError(f"Cannot resume into {output}: {final} was trained with another "
                              "conf or on other data; drop --resume to train anew.")
         logger.info(f"{final} was trained with another conf or on other data: training anew.")
-    D = descriptor_conf["dim"]
-    dims = dict(K=conf["K"], L=conf["L"], num_layers=conf["num_layers"],
-                num_heads=conf["num_heads"], attn_dropout_p=conf["attn_dropout"])
-    stage2 = dict(affinities=affinities, weight_decay=conf["weight_decay"], epochs=conf["epochs"],
-                  radio_dropout=conf["radio_dropout"],
-                  query_radio_dropout=conf["query_radio_dropout"])
-    torch.manual_seed(conf["seed"])  # model initialisation
+    run = Training(conf, table, train_split, val_split, d, extra, overwrite, resume)
     if method == "csa":
-        model = GCSA.csa(D, conf["output_dim"], **dims)
-        csa = CSALoss(conf["output_dim"], conf["L"] + 1, conf["csa_temperature"], conf["csa_alpha"])
-        objective = Objective(model, conf["num_bins"], conf["self_positive"], csa)
-        best = run_stage("csa", objective, table, train_split, val_split, conf, stage2, d,
-                         output / "csa", dict(extra, train_conf=conf), overwrite, resume)
+        best = train_csa(run, descriptor_conf["dim"], output)
     else:
-        w_state, proj_dim = {}, D if conf["proj_dim"] is None else conf["proj_dim"]
-        if stage1_checkpoint is None and proj_dim == D:
-            logger.info(f"proj_dim = descriptor dim {D}: W is the identity, no stage 1.")
-        elif stage1_checkpoint is None:
-            # zero layers and K1+1 = output_dim: only W has parameters
-            w = GCSA(D, proj_dim, conf["K1"] + 1, conf["K1"], conf["K1"], 0, 1, 0,
-                     conf["input_dropout1"])
-            stage1 = dict(affinities=[], weight_decay=conf["weight_decay1"], epochs=conf["epochs1"])
-            stage1_checkpoint = run_stage(
-                "stage1", Objective(w, conf["num_bins"], conf["self_positive"]), table,
-                train_split, val_split, conf, stage1, d, output / "stage1",
-                dict(extra, train_conf=conf), overwrite, resume,
-            )
-        if stage1_checkpoint is not None:  # given (read above) or trained just now
-            w_ckpt = w_ckpt or read_checkpoint(stage1_checkpoint)
-            proj_dim = w_ckpt["proj_dim"]
-            w_state = {k: v for k, v in w_ckpt["model"].items() if k.startswith("input_proj.")}
-        torch.manual_seed(conf["seed"])
-        model = GCSA(D, proj_dim, conf["output_dim"], aff_dim=affinity_dim(affinities, conf["L"]),
-                     input_dropout_p=conf["input_dropout"], **dims)
-        model.load_state_dict(w_state, strict=False)
-        model.input_proj.requires_grad_(False)
-        best = run_stage(
-            "stage2", Objective(model, conf["num_bins"], conf["self_positive"]), table,
-            train_split, val_split, conf, stage2, d, output / "stage2",
-            dict(extra, train_conf=conf, stage1=_path_within(stage1_checkpoint, output)),
-            overwrite, resume,
-        )
+        best = train_gcsa(run, descriptor_conf["dim"], output, stage1_checkpoint, w_ckpt)
     if d.rank == 0:
         _copy(best, final)
         logger.info(f"Wrote {final}.")
@@ -592,24 +468,6 @@ def main(
         dist.barrier()
         dist.destroy_process_group()
     return final
-
-
-def _parse_value(text: str, like: Any) -> Any:
-    if isinstance(like, bool):
-        if text.lower() not in ("true", "false", "1", "0"):
-            raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
-        return text.lower() in ("true", "1")
-    return type(like)(text)
-
-
-def _json_dict(text: str) -> dict:
-    try:
-        value = json.loads(text)
-    except ValueError:
-        value = None
-    if not isinstance(value, dict):
-        raise argparse.ArgumentTypeError(f"expected a JSON dict, got {text!r}")
-    return value
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -621,7 +479,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--side_info", type=Path, help="side-info .h5 (needed for affinities)")
     parser.add_argument("--output", type=Path, required=True)
     parser.add_argument("--conf", choices=sorted(CONFS), default="cpu")
-    parser.add_argument("--method", choices=["gcsa", "csa"], default="gcsa")
+    parser.add_argument("--method", choices=list(METHODS), default="gcsa")
     parser.add_argument("--descriptor_conf", default=None,
                         help="JSON dict or name of the global descriptor conf (stored, checked)")
     parser.add_argument("--stage1_checkpoint", type=Path,
@@ -630,25 +488,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--overwrite", action="store_true", help="ignore existing checkpoints")
     parser.add_argument("--resume", action="store_true",
                         help="only resume: fail if the output holds a training of other conf/data")
-    parser.add_argument("--affinities", nargs="*", choices=AFFINITIES, default=None,
-                        help="side affinities (none = visual only); default from --conf")
-    parser.add_argument("--affinity_conf", type=_json_dict, default=None,
-                        help='JSON overrides of affinity.DEFAULT_CONF, e.g. \'{"radius": 50}\'')
-    for key, value in CONFS["lamar"].items():
-        if key not in ("affinities", "affinity_conf"):
-            parser.add_argument(f"--{key}", type=lambda t, v=value: _parse_value(t, v),
-                                default=None, help=f"conf entry (lamar: {value})")
+    add_conf_arguments(parser)
     return parser.parse_args(argv)
-
-
-def conf_from_args(args: argparse.Namespace) -> dict:
-    """The named conf with every flag that was given applied on top."""
-    conf = copy.deepcopy(CONFS[args.conf])
-    for key in conf:
-        value = getattr(args, key, None)
-        if value is not None:
-            conf[key] = list(value) if key == "affinities" else value
-    return conf
 
 
 def descriptor_conf_arg(text: str | None) -> dict | None:

@@ -42,10 +42,13 @@ from . import logger, synthetic  # noqa: E402
 from .capture import Capture, ImageRecord  # noqa: E402
 from .errors import (  # noqa: E402
     UnknownNameError, about, UserError, command, existing_dir, existing_file, output_file, positive)
-from .evaluate import load_labels, pose_errors, ranked_relevance  # noqa: E402
-from .features import read_image, read_keypoints  # noqa: E402
-from .io import atomic_path, pairs_to_retrieval, read_global_descriptors, read_matches, read_pairs  # noqa: E402
-from .localize import MULTIPLIER_SINGLE, load_model, point3D_ids, read_results  # noqa: E402
+from .evaluate import pose_errors, ranked_relevance  # noqa: E402
+from .features import read_image  # noqa: E402
+from .io import (atomic_path, pairs_to_retrieval, read_global_descriptors, read_keypoints,
+                 read_matches, read_pairs, read_results)  # noqa: E402
+from .labels import load_labels  # noqa: E402
+from .localize import MULTIPLIER_SINGLE, point3D_ids  # noqa: E402
+from .triangulation import load_model  # noqa: E402
 
 if TYPE_CHECKING:
     import pycolmap

@@ -17,10 +17,10 @@ import argparse
 from pathlib import Path
 from typing import Sequence
 
-from gcsa_hloc import evaluate, logger, train
+from gcsa_hloc import evaluate, logger, report, train, train_inputs
 from gcsa_hloc.errors import (FormatError, UnknownNameError, UserError, command, existing_dir,
                               existing_file, output_dir)
-from pipelines import report
+from gcsa_hloc.train_conf import CONFS as TRAIN_CONFS
 
 # table label -> (method, training conf overrides)
 VARIANTS: dict[str, tuple[str, dict]] = {
@@ -60,11 +60,11 @@ def run_inputs(results: Path, outputs: Path | None = None) -> dict[str, Path]:
 def check_inputs(found: dict[str, Path]) -> None:
     """Refuse inputs that training or evaluation would fail on, before the first training:
     labels that do not load, descriptors or side info lacking a labelled image."""
-    labels = [train.read_labels(found[k], f"--{k}") for k in ("fit", "select", "val")]
-    names = train.labelled_images(labels)
-    train.check_h5_images("--global_descriptors", [found["global_descriptors"]], names,
+    labels = [train_inputs.read_labels(found[k], f"--{k}") for k in ("fit", "select", "val")]
+    names = train_inputs.labelled_images(labels)
+    train_inputs.check_h5_images("--global_descriptors", [found["global_descriptors"]], names,
                           "global_descriptor")
-    train.check_h5_images("--side_info", [found["side_info"]], names)
+    train_inputs.check_h5_images("--side_info", [found["side_info"]], names)
 
 
 def main(
@@ -76,9 +76,9 @@ def main(
 ) -> dict:
     """Train the variants (cached in compare/ beside `results`) and return evaluate.main's
     report; `inputs` (fit, select, val, global_descriptors, side_info) override the run's."""
-    if train_conf not in train.CONFS:
+    if train_conf not in TRAIN_CONFS:
         raise UnknownNameError(f"--train_conf: unknown conf {train_conf!r}; choose from "
-                               f"{sorted(train.CONFS)}.")
+                               f"{sorted(TRAIN_CONFS)}.")
     unknown = sorted(set(variants or ()) - set(VARIANTS))
     if unknown:
         raise UnknownNameError(f"--variants: unknown {unknown}; choose from {sorted(VARIANTS)}.")
@@ -87,7 +87,7 @@ def main(
     check_inputs(found)
     fit, select, val = found["fit"], found["select"], found["val"]
     global_descriptors, side_info = found["global_descriptors"], found["side_info"]
-    fitted = train.fit_to_labels(train.CONFS[train_conf], fit, "--fit")
+    fitted = train.fit_to_labels(TRAIN_CONFS[train_conf], fit, "--fit")
     compare = Path(results).parent / "compare"
     output_dir("--results", compare)
     checkpoints = {}
@@ -118,7 +118,7 @@ def cli(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--val", type=Path, help="evaluation labels")
     parser.add_argument("--global_descriptors", type=Path)
     parser.add_argument("--side_info", type=Path)
-    parser.add_argument("--train_conf", default="cpu", choices=sorted(train.CONFS))
+    parser.add_argument("--train_conf", default="cpu", choices=sorted(TRAIN_CONFS))
     parser.add_argument("--variants", nargs="+", choices=sorted(VARIANTS))
     args = parser.parse_args(argv)
     return main(args.results, args.outputs, args.train_conf, args.variants,

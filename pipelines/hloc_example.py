@@ -25,22 +25,29 @@ import argparse
 from pathlib import Path
 from typing import Sequence
 
-from gcsa_hloc import (features, global_features, localize, logger, matching, pairs_from_gcsa,
-                       side_info, train)
+from gcsa_hloc import (features, global_features, logger, matching, pairs_from_gcsa, side_info,
+                       train_conf)
 from gcsa_hloc.errors import (MissingInputError, UserError, about, command, existing_dir,
                               existing_file, output_dir, positive)
 from gcsa_hloc.evaluate import POSE_THRESHOLDS, pose_errors, pose_recall
 from gcsa_hloc.hloc_compat import (extract_features, localize_sfm, match_features,
                                    pairs_from_retrieval, triangulation)
 from gcsa_hloc.hloc_export import QUERY_GT, QUERY_LIST, REFERENCE
-from gcsa_hloc.io import read_image_list, read_model, write_top_pairs
+from gcsa_hloc.triangulation import quiet_colmap
+from gcsa_hloc.io import read_image_list, read_model, read_results, write_top_pairs
 from gcsa_hloc.model import read_checkpoint
+from gcsa_hloc.report import Column, format_header, format_row
 from pipelines import train_from_sfm
+
+# the recall table, printed a row at a time as the query sessions are localized
+COLUMNS = (Column("re-ranker", 14, "<"), Column("session", 22, "<"), Column("#q", 4),
+           *(Column(f"({deg:g}°, {m:g}m)", 14) for deg, m in POSE_THRESHOLDS.values()))
+
 
 def estimates_by_name(results: Path, names: Sequence[str]) -> dict:
     """{query name: cam_to_world} of a results file; hloc's localize_sfm writes basenames (or
     camera/basename), which are mapped back to the full names they uniquely end with."""
-    poses = localize.read_results(results)
+    poses = read_results(results)
     suffix = {}
     for n in names:
         parts = n.split("/")
@@ -62,8 +69,8 @@ def recall_table(results: Path, gt: dict, label: str) -> dict:
         sub = {n: T for n, T in gt.items() if n.split("/")[0] == session}
         recall = {k: 100 * v for k, v in pose_recall(*pose_errors(est, sub)).items()}
         table[session] = {"num_queries": len(sub), **recall}
-        print(f"{label:<14}{session:<22}{len(sub):>4}"
-              + "".join(f"{v:>14.1f}" for v in recall.values()))
+        print(format_row(COLUMNS, [label, session, str(len(sub)),
+                                   *(f"{v:.1f}" for v in recall.values())]))
     return table
 
 
@@ -79,7 +86,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         choices=sorted(match_features.confs))
     parser.add_argument("--label_matcher",
                         help="matcher of the GCSA labels (default: LightGlue on CUDA, else mnn)")
-    parser.add_argument("--train_conf", choices=sorted(train.CONFS),
+    parser.add_argument("--train_conf", choices=sorted(train_conf.CONFS),
                         help="GCSA training conf (default: by size and device)")
     parser.add_argument("--num_map_pairs", type=int, default=5)
     parser.add_argument("--num_loc", type=int, nargs="+", default=[10],
@@ -117,7 +124,7 @@ def check_args(args: argparse.Namespace) -> tuple[list[str], list[str], dict | N
     with about("--dataset"):
         db_names = sorted(im.name for im in read_model(args.dataset / REFERENCE).images.values())
         query_names = read_image_list(args.dataset / QUERY_LIST)
-        gt = localize.read_results(args.dataset / QUERY_GT) if (
+        gt = read_results(args.dataset / QUERY_GT) if (
             args.dataset / QUERY_GT).exists() else None
     if not db_names or not query_names:
         raise UserError(f"--dataset: {args.dataset} has no "
@@ -133,7 +140,7 @@ def run(args: argparse.Namespace) -> dict:
     reference = dataset / REFERENCE  # posed database images, no points (hloc's sfm_empty)
     queries = dataset / QUERY_LIST
     outputs.mkdir(parents=True, exist_ok=True)
-    localize.quiet_colmap()
+    quiet_colmap()
     feature_conf = extract_features.confs[args.local_features]
     matcher_conf = match_features.confs[args.matcher]
     num_loc = sorted(set(args.num_loc))
@@ -156,8 +163,7 @@ def run(args: argparse.Namespace) -> dict:
     if not (reference_sfm / "points3D.bin").exists():
         triangulation.main(reference_sfm, reference, images, sfm_pairs, feature_path, sfm_matches)
 
-    print(f"{'re-ranker':<14}{'session':<22}{'#q':>4}" + "".join(
-        f"{f'({d:g}°, {m:g}m)':>14}" for d, m in POSE_THRESHOLDS))
+    print(format_header(COLUMNS))
     report: dict = {}
     for reranker in args.reranker:
         loc_pairs = outputs / f"pairs-query-{reranker}{max(num_loc)}.txt"

@@ -35,21 +35,25 @@ from gcsa_hloc import (
     logger,
     matching,
     pairs_from_gcsa,
+    report,
     side_info,
     synthetic,
     train,
+    train_conf,
+    triangulation,
     visualization,
 )
 from gcsa_hloc.capture import Capture, ImageRecord, read_trajectories
-from gcsa_hloc.evaluate import (lamar_pose_errors, load_labels, pose_errors, pose_recall,
+from gcsa_hloc.evaluate import (POSE_THRESHOLDS, lamar_pose_errors, pose_errors, pose_recall,
                                 ranked_relevance, retrieval_metrics)
-from gcsa_hloc.errors import (UnknownNameError, UserError, about, command, existing_dir,
-                              existing_file, output_dir, output_file, positive)
-from gcsa_hloc.io import FormatError, pairs_to_retrieval, read_pairs, write_top_pairs
+from gcsa_hloc.errors import (FormatError, UnknownNameError, UserError, about, command,
+                              existing_dir, existing_file, output_dir, output_file, positive)
+from gcsa_hloc.io import (pairs_to_retrieval, read_pairs, read_results, write_results,
+                          write_top_pairs)
+from gcsa_hloc.labels import load_labels
 from gcsa_hloc.model import read_checkpoint
 from gcsa_hloc.rerank import LEARNED, RERANKERS
 from gcsa_hloc.steps import Step, Steps
-from pipelines import report
 
 if TYPE_CHECKING:  # importing pycolmap before numpy breaks Pillow's PNG writer (a zlib clash)
     import pycolmap
@@ -132,7 +136,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--matcher", default=matching.DEFAULT_CONF)
     parser.add_argument("--label_matcher", default="mnn",
                         help="matcher of the ground-truth labelling (LightGlue is exact but slow)")
-    parser.add_argument("--train_conf", default="cpu", choices=sorted(train.CONFS))
+    parser.add_argument("--train_conf", default="cpu", choices=sorted(train_conf.CONFS))
     parser.add_argument("--num_candidates", type=int, default=100)
     parser.add_argument("--num_pairs_map", type=int, default=5)
     parser.add_argument("--num_loc", type=int, nargs="+", default=[1, 10])
@@ -272,9 +276,10 @@ def build_map(run: Run, feats: Step, glob: Step, side: Step) -> tuple[Step, Step
                          pairs=pairs, matches=matches, map=map_id)
     if not sfm.done:
         with run.timer("triangulation"):
-            localize.triangulate(sfm / "model", localize.reconstruction_from_images(run.map_images),
-                                 run.image_dir, pairs / "pairs.txt", feats / "features.h5",
-                                 matches / "matches.h5", seed=run.args.seed)
+            triangulation.triangulate(sfm / "model",
+                                      triangulation.reconstruction_from_images(run.map_images),
+                                      run.image_dir, pairs / "pairs.txt", feats / "features.h5",
+                                      matches / "matches.h5", seed=run.args.seed)
         sfm.finish()
     return matches, sfm
 
@@ -311,7 +316,7 @@ def label(run: Run, feats: Step, glob: Step, mode: str) -> Step:
 def train_reranker(run: Run, method: str, labels: Step, glob: Step, side: Step,
                    descriptor_conf: dict) -> Step:
     """A CSA or GCSA checkpoint trained on the map labels (resumes an interrupted training)."""
-    conf = train.fit_to_labels(train.CONFS[run.args.train_conf], labels / "labels-fit.npz")
+    conf = train.fit_to_labels(train_conf.CONFS[run.args.train_conf], labels / "labels-fit.npz")
     step = run.steps.step("train", f"{method}-{run.args.train_conf}", {"method": method, **conf},
                           labels=labels, descriptors=glob, side=side)
     if not step.done:
@@ -374,7 +379,7 @@ def localize_queries(run: Run, ranking: Step, k: int, feats: Step, matches: Step
                                     matches / "matches.h5", rig=rig, seed=run.args.seed,
                                     covisibility_clustering=clustering != "off",
                                     cluster_by_rank=clustering == "rank")
-            localize.write_results(step / "results.txt", res)
+            write_results(step / "results.txt", res)
             localize.write_session_poses(step / f"poses_{run.scene.name}", res, loc_queries)
     return step.finish()
 
@@ -385,7 +390,7 @@ def pose_errors_of(run: Run, step: Step, sid: str) -> tuple[Any, Any]:
     with `--recall_per_image`."""
     if run.args.recall_per_image:
         gt = {r.name: r.cam_to_world for r in run.queries[sid]}
-        return pose_errors(localize.read_results(step / "results.txt"), gt)
+        return pose_errors(read_results(step / "results.txt"), gt)
     session = run.capture.session(sid)
     poses = read_trajectories(step / f"poses_{run.scene.name}_{sid}.txt")
     estimates = {key: poses[key] for key in poses.keys()}
@@ -420,10 +425,8 @@ def evaluate(run: Run, rankings: dict[str, Step], localized: dict[tuple[str, int
         for sid in run.evaluated:
             device = device_of(sid)
             rot, trans = pose_errors_of(run, step, sid)
-            recall = pose_recall(rot, trans)
             loc = entry["localization"].setdefault(device, {"num_queries": len(rot)})
-            loc[f"top{k}"] = {th: 100 * recall[f"({deg:g}deg, {m:g}m)"]
-                              for th, (deg, m) in report.THRESHOLDS.items()}
+            loc[f"top{k}"] = {th: 100 * v for th, v in pose_recall(rot, trans).items()}
             errors.setdefault(name, {}).setdefault(device, {})[f"top{k}"] = (rot, trans)
         if labels is not None and name != "oracle" and entry["retrieval"] is None:
             entry["retrieval"] = retrieval_per_device(run, rankings[name] / "pairs.txt", labels)
@@ -495,7 +498,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
 def run(args: argparse.Namespace) -> dict:
     """The pipeline steps for parsed arguments (see the module docstring)."""
     rerankers = resolve_rerankers(args.reranker)
-    localize.quiet_colmap()
+    triangulation.quiet_colmap()
     r = start(args)
     local, glob_conf = local_conf(args), global_features.confs.get(args.global_features,
                                                                    args.global_features)
@@ -523,7 +526,7 @@ def run(args: argparse.Namespace) -> dict:
         match(r, feats, args.matcher, ranking / f"pairs-top{max(args.num_loc)}.txt",
               "query matching")
 
-    reconstruction = localize.load_model(sfm / "model")
+    reconstruction = triangulation.load_model(sfm / "model")
     loc_queries = localize.queries_from_capture(r.capture, list(r.queries))
     localized = {(name, k): localize_queries(r, ranking, k, feats, matches, sfm, reconstruction,
                                              loc_queries)
@@ -547,7 +550,7 @@ def run(args: argparse.Namespace) -> dict:
                 {n: s / "results.txt" for (n, top), s in localized.items() if top == k}, labels,
                 reconstruction, feats / "features.h5", matches / "matches.h5",
                 glob / "global-feats.h5", k)
-    print(report.format_table(results))
+    print(report.localization_table(results, POSE_THRESHOLDS))
     print(r.timer.summary())
     logger.info("Results in %s.", json_path)
     return results

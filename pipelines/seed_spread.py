@@ -17,12 +17,13 @@ from typing import Sequence
 
 import numpy as np
 
-from gcsa_hloc import logger
+from gcsa_hloc import logger, report
 from gcsa_hloc.errors import FormatError, UserError, command, existing_file, output_file
-from pipelines import report
+from gcsa_hloc.evaluate import POSE_THRESHOLDS
 
-CELLS = {"top1 5°/1m": ("top1", "5deg_1m"), "top10 5°/1m": ("top10", "5deg_1m"),
-         "top1 1°/10cm": ("top1", "1deg_10cm")}
+# cell label -> (top-k, threshold name) of the results' localization entries
+CELLS = {f"{top} {report.pose_label(*POSE_THRESHOLDS[th])}": (top, th)
+         for top, th in (("top1", "5deg_1m"), ("top10", "5deg_1m"), ("top1", "1deg_10cm"))}
 
 
 def read_results(path: Path) -> dict:
@@ -69,14 +70,12 @@ def spread(paths: Sequence[Path]) -> dict[str, dict[str, dict[str, dict[str, flo
 def format_spread(table: dict) -> str:
     """One line per re-ranker and device: `mean [min, max]` per cell."""
     cells = [*CELLS, "mAP@10"]
-    header = f"{'re-ranker':<13}{'device':<10}" + "".join(f"{c:>22}" for c in cells)
-    lines = [header, "-" * len(header)]
-    for name, devices in table.items():
-        for device, values in devices.items():
-            row = [f"{v['mean']:.1f} [{v['min']:.1f}, {v['max']:.1f}]" if v else "-"
-                   for v in (values.get(c) for c in cells)]
-            lines.append(f"{name:<13}{device:<10}" + "".join(f"{r:>22}" for r in row))
-    return "\n".join(lines)
+    columns = [report.Column("re-ranker", 13, "<"), report.Column("device", 10, "<"),
+               *(report.Column(c, 22) for c in cells)]
+    rows = [[name, device, *(f"{v['mean']:.1f} [{v['min']:.1f}, {v['max']:.1f}]" if v else "-"
+                             for v in (values.get(c) for c in cells))]
+            for name, devices in table.items() for device, values in devices.items()]
+    return report.format_table(columns, rows)
 
 
 def main(paths: Sequence[Path], output: Path | None = None) -> dict:

@@ -32,9 +32,12 @@ from gcsa_hloc.affinity import AFFINITIES, check_names
 from gcsa_hloc.errors import (UnknownNameError, UserError, about, command, existing_dir,
                               existing_file, output_dir, positive)
 from gcsa_hloc.io import atomic_path, list_h5_names
+from gcsa_hloc.labels import load_table
 from gcsa_hloc.matching import check_conf as check_matcher
 from gcsa_hloc.rerank import get_reranker
 from gcsa_hloc.steps import Steps
+from gcsa_hloc.train_conf import CONFS as TRAIN_CONFS
+from gcsa_hloc.train_inputs import check_h5_images
 
 SMALL_MAP = 100  # posed images below which the CPU default conf is `tiny`
 TEST_FRACTION = 0.15
@@ -70,9 +73,9 @@ def check_inputs(reference_sfm: Path, features: Path, global_descriptors: Path, 
                  max_queries: int | None, seed: int) -> list[str]:
     """Refuse bad flags, paths and files before the first step runs; returns the names of the
     posed model images."""
-    if train_conf is not None and train_conf not in train.CONFS:
+    if train_conf is not None and train_conf not in TRAIN_CONFS:
         raise UnknownNameError(f"--train_conf: unknown conf {train_conf!r}; choose from "
-                               f"{sorted(train.CONFS)}.")
+                               f"{sorted(TRAIN_CONFS)}.")
     with about("--affinities"):
         check_names(affinities or [])
     if matcher is not None:
@@ -88,11 +91,11 @@ def check_inputs(reference_sfm: Path, features: Path, global_descriptors: Path, 
     with about("--reference_sfm"):
         names, _, _ = ground_truth.posed_model_images(Path(reference_sfm))
     model = f"the model {reference_sfm}"
-    train.check_h5_images("--features", [features], names, "keypoints", model)
-    train.check_h5_images("--global_descriptors", [global_descriptors], names,
-                          "global_descriptor", model)
+    check_h5_images("--features", [features], names, "keypoints", model)
+    check_h5_images("--global_descriptors", [global_descriptors], names, "global_descriptor",
+                    model)
     if side_info_path is not None:
-        train.check_h5_images("--side_info", [side_info_path], names, of=model)
+        check_h5_images("--side_info", [side_info_path], names, of=model)
     existing_file("--matches", matches)
     return names
 
@@ -133,7 +136,7 @@ def main(
     if affinities is None:
         affinities = supported_affinities(side_path, names)
     conf_name = train_conf or choose_conf(len(names), torch.cuda.is_available())
-    conf = {**train.CONFS[conf_name], "affinities": list(affinities)}
+    conf = {**TRAIN_CONFS[conf_name], "affinities": list(affinities)}
     logger.info("Training conf %s with affinities %s (%d model images).", conf_name,
                 conf["affinities"], len(names))
     if num_candidates is None:
@@ -162,7 +165,7 @@ def main(
                             trained.dir, side_info=side_path, method="gcsa",
                             descriptor_conf={"name": Path(global_descriptors).stem})
     trained.finish()
-    table, splits = evaluate.load_table([test], [global_descriptors], side_path)
+    table, splits = load_table([test], [global_descriptors], side_path)
     metrics = evaluate.compare(table, splits[0], {
         "none": get_reranker("none"), "gcsa": get_reranker("gcsa", {"device": "cpu"}, checkpoint)})
     result = dict(checkpoint=str(checkpoint), side_info=str(side_path), conf=conf_name,
@@ -188,7 +191,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--output", type=Path, required=True)
     parser.add_argument("--side_info", type=Path,
                         help="side-info file with database poses (and radio / query headings)")
-    parser.add_argument("--train_conf", choices=sorted(train.CONFS),
+    parser.add_argument("--train_conf", choices=sorted(TRAIN_CONFS),
                         help="default: lamar on CUDA, else tiny (< 100 images) or cpu")
     parser.add_argument("--affinities", nargs="*", choices=AFFINITIES,
                         help="override the supported affinities")

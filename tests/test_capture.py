@@ -8,8 +8,8 @@ import pytest
 
 from gcsa_hloc import capture
 from gcsa_hloc.capture import Capture, RadioMeasurements
-from gcsa_hloc.localize import reconstruction_from_images
-from gcsa_hloc.io import FormatError
+from gcsa_hloc.triangulation import reconstruction_from_images
+from gcsa_hloc.errors import FormatError
 from helpers import replace_line
 
 FIXTURE = Path(__file__).parent / "fixtures" / "lamar_quirks"

@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 import torch
 
-from gcsa_hloc import pairs_from_gcsa, train
+from gcsa_hloc import pairs_from_gcsa, train, train_conf
 from gcsa_hloc.evaluate import ranked_relevance, retrieval_metrics
 from gcsa_hloc.ground_truth import candidates_by_name
 from gcsa_hloc.io import pairs_to_retrieval, read_pairs, write_global_descriptors
-from gcsa_hloc.side_info import DELTA_MAX, _pose_entry, _write_groups, radio_distance
+from gcsa_hloc.side_info import DELTA_MAX, pose_entry, radio_distance, write_side_info
 
 from helpers import look_at
 
@@ -31,7 +31,7 @@ ACCESS_POINTS, FREQ_MHZ, FLOOR_LOSS_DB, SENSITIVITY_DBM = 3, 2437.0, 25.0, -80.0
 K = 15  # candidates GCSA re-ranks (tiny conf)
 MARGIN = 0.25  # mAP@10 GCSA must gain over `none`
 # the tiny conf with W the identity (no stage 1), smaller batches and a higher lr: seconds
-CONF = {**train.CONFS["tiny"], "proj_dim": None, "batch_size": 8, "epochs": 3, "lr": 3e-3}
+CONF = {**train_conf.CONFS["tiny"], "proj_dim": None, "batch_size": 8, "epochs": 3, "lr": 3e-3}
 
 
 def view_names(session: str, views: np.ndarray) -> list[tuple[str, int, int]]:
@@ -52,7 +52,7 @@ def simulated_radio(centres: np.ndarray, floors: np.ndarray, aps: np.ndarray,
 
 
 def write_labels(path: Path, queries: list[tuple], db: list[tuple], feats: Path) -> None:
-    """Ground-truth .npz (evaluate.load_labels layout) of `queries` against all of `db`, in
+    """Ground-truth .npz (labels.load_labels layout) of `queries` against all of `db`, in
     initial (descriptor) order: relevant iff same floor and same place."""
     qnames, dnames = [q[0] for q in queries], [d[0] for d in db]
     in_db = qnames[0] in dnames  # map queries: every other map image
@@ -94,10 +94,10 @@ def make_building(root: Path, seed: int) -> SimpleNamespace:
     entries = {}
     for i, (name, c, a) in enumerate(zip(names, centres, yaw)):
         pose = look_at(c, c + [np.cos(a), np.sin(a), 0]) if name.startswith("map/") else None
-        entries[name] = {**_pose_entry(pose), "radio": radio[i], "session": name.split("/")[0]}
+        entries[name] = {**pose_entry(pose), "radio": radio[i], "session": name.split("/")[0]}
     side = root / "side_info.h5"
     vocabulary = [f"wifi:02:00:00:00:0{f}:{a:02x}" for f in range(2) for a in range(ACCESS_POINTS)]
-    _write_groups(side, entries, vocabulary, 10.0)
+    write_side_info(side, entries, vocabulary, 10.0)
     for split, queries in (("train", sets["map"]), ("val", sets["query_val"]),
                            ("test", sets["query_test"])):
         write_labels(root / f"{split}.npz", queries, sets["map"], feats)

@@ -38,6 +38,10 @@ def command_line_modules():
         match = re.search(r'if __name__ == "__main__":\n\s+(\w+)\(\)', path.read_text())
         if match:
             found.append((f"{path.parent.name}.{path.stem}", match.group(1)))
+    for path in sorted(root.glob("gcsa_hloc/*/__main__.py")):  # packages: python -m gcsa_hloc.X
+        match = re.search(r"^(\w+)\(\)$", path.read_text(), re.MULTILINE)
+        if match:
+            found.append((f"gcsa_hloc.{path.parent.name}", match.group(1)))
     return found
 
 

@@ -15,14 +15,15 @@ import numpy as np
 import pytest
 
 from clitest import Case, Tree, bad_file, check
-from gcsa_hloc import evaluate, features, global_features, localize, matching
+from gcsa_hloc import backends, evaluate, features, global_features, localize, matching
 from gcsa_hloc.errors import FormatError, UnknownNameError, UserError
 from gcsa_hloc.io import (H5Appender, list_h5_names, read_global_descriptors, read_keypoints,
-                          read_matches, read_pairs)
+                          read_matches, read_pairs, read_results)
 
 FEATS, GLOBAL, MATCH = "gcsa_hloc.features", "gcsa_hloc.global_features", "gcsa_hloc.matching"
 GT, LOC, EVAL, EXPORT = ("gcsa_hloc.ground_truth", "gcsa_hloc.localize", "gcsa_hloc.evaluate",
                          "gcsa_hloc.hloc_export")
+TRI = "gcsa_hloc.triangulation"
 
 
 def flags(defaults: dict, changes: dict) -> list:
@@ -232,6 +233,10 @@ CASES = [
          lambda g, t: ["map/nope.jpg"]),
     Case("tri-sfm-dir-not-a-model", LOC, lambda g, t: tri(g, t, sfm_dir=non_empty(t)),
          lambda g, t: ["--sfm_dir", t / "mine"]),
+    Case("triangulation-sfm-dir-not-a-model", TRI,
+         lambda g, t: tri(g, t, sfm_dir=non_empty(t))[1:], lambda g, t: ["--sfm_dir", t / "mine"]),
+    Case("triangulation-unknown-map-session", TRI,
+         lambda g, t: tri(g, t, map_session="nope")[1:], lambda g, t: ["--map_session", "nope"]),
     # evaluate: poses
     Case("eval-results-empty", EVAL, lambda g, t: poses(g, t, results=bad_file(t, "empty")),
          lambda g, t: [t / "bad-empty", "no pose"]),
@@ -329,7 +334,7 @@ def test_check_conf_names_the_known_confs():
         module.check_conf(module.confs[known])
         with pytest.raises(UnknownNameError, match=f"--flag: unknown .*'nope'.*{re.escape(known)}"):
             module.check_conf("nope", "--flag")
-    if features.hloc_module("extract_features") is None:
+    if backends.hloc_module("extract_features") is None:
         with pytest.raises(UnknownNameError, match="hloc"):
             features.check_conf({"model": {"name": "superpoint"}})
 
@@ -337,9 +342,9 @@ def test_check_conf_names_the_known_confs():
 def test_readers_name_file_and_image_or_pair(good, tmp_path):
     name, e = map_names(good)[0], re.escape
     with pytest.raises(UnknownNameError, match=f"map/nope.jpg .*{e(str(good.features))}"):
-        read_keypoints(good.features, "map/nope.jpg")
+        read_keypoints(good.features, ["map/nope.jpg"])
     with pytest.raises(FormatError, match=e(f"{name} in {good.global_feats} has no 'keypoints'")):
-        read_keypoints(good.global_feats, name)
+        read_keypoints(good.global_feats, [name])
     with pytest.raises(FormatError, match=e(f"{name} in {good.features} has no 'global_desc")):
         read_global_descriptors(good.features, [name])
     with pytest.raises(UnknownNameError, match=e(f"{name}, map/nope.jpg)") + ".*"
@@ -364,7 +369,7 @@ def test_h5_output_that_is_not_hdf5_is_refused(tmp_path):
 def test_empty_results_warn_and_evaluate_refuses(good, tmp_path, caplog):
     empty = bad_file(tmp_path, "empty")
     with caplog.at_level(logging.WARNING, logger="gcsa_hloc"):
-        assert localize.read_results(empty) == {}
+        assert read_results(empty) == {}
     assert "holds no pose" in caplog.text
     with pytest.raises(UserError, match="holds no pose"):
         evaluate.evaluate_poses(empty, good.localization)
@@ -372,7 +377,7 @@ def test_empty_results_warn_and_evaluate_refuses(good, tmp_path, caplog):
     assert all(v == 1.0 for v in report["recall"].values())
     zero_quaternion = text(tmp_path, "z.txt", f"{map_names(good)[0]} 0 0 0 0 1 2 3\n")
     with pytest.raises(FormatError, match="z.txt:1: .*non-zero quaternion"):
-        localize.read_results(zero_quaternion)
+        read_results(zero_quaternion)
 
 
 def test_partly_unknown_retrieval_warns_and_localizes(good, tmp_path, caplog):

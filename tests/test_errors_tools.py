@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from clitest import Case, Tree, bad_file, check
-from gcsa_hloc import side_info, synthetic, train
+from gcsa_hloc import side_info, synthetic, train, train_conf
 from gcsa_hloc.errors import UserError
 from gcsa_hloc.model import read_checkpoint
 
@@ -267,7 +267,7 @@ def test_a_scene_without_radio_trains_on_positions(good, tmp_path, caplog):
     scene = without_radio(good.scene, tmp_path / "scene")
     assert "wifi" not in (scene / "sessions" / "map" / "sensors.txt").read_text()
     side = side_info.main(scene, tmp_path / "side_info.h5")
-    conf = train.fit_to_labels(train.CONFS["tiny"], fit(good))
+    conf = train.fit_to_labels(train_conf.CONFS["tiny"], fit(good))
     assert conf["affinities"] == ["positional-db", "radio"]
     caplog.clear()  # side_info warned about the missing radio already
     with caplog.at_level(logging.WARNING, logger="gcsa_hloc"):
@@ -290,8 +290,8 @@ def test_overwrite_replaces_only_a_scene_of_ours(tmp_path, monkeypatch):
         (root / synthetic.SCENE_FILE).write_text(json.dumps({"seed": seed}))
         return 0
 
-    monkeypatch.setattr(synthetic, "build", lambda params, seed: None)
-    monkeypatch.setattr(synthetic, "_write_scene", fake_scene)
+    monkeypatch.setattr(synthetic.scene, "build", lambda params, seed: None)
+    monkeypatch.setattr(synthetic.scene, "_write_scene", fake_scene)
     root = synthetic.generate(tmp_path / "scene", preset="tiny", seed=1)
     assert synthetic.is_scene(root)
     synthetic.generate(root, preset="tiny", seed=2, overwrite=True)
@@ -314,7 +314,7 @@ def test_overwrite_replaces_only_a_scene_of_ours(tmp_path, monkeypatch):
     (["--room_height", "9"], "--floor_height"),
 ])
 def test_scene_counts_are_checked_before_building(tmp_path, monkeypatch, flags, mention):
-    monkeypatch.setattr(synthetic, "build", lambda *a: pytest.fail("built a bad scene"))
+    monkeypatch.setattr(synthetic.scene, "build", lambda *a: pytest.fail("built a bad scene"))
     fails_in_process(synthetic.cli, synth(None, tmp_path, *flags), [mention], tmp_path)
 
 

@@ -3,10 +3,16 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
-from gcsa_hloc.evaluate import (expand_rigs, lamar_pose_errors, load_labels, load_table, pose_errors,
+from gcsa_hloc import evaluate
+from gcsa_hloc.evaluate import (METRIC_NAMES, compare, expand_rigs, lamar_pose_errors, pose_errors,
                                 pose_recall, retrieval_metrics)
-from gcsa_hloc.io import FormatError, write_global_descriptors
+from gcsa_hloc.errors import FormatError
+from gcsa_hloc.io import write_global_descriptors
+from gcsa_hloc.labels import Split, Table, load_labels, load_table
+from gcsa_hloc.model import GCSA, save_checkpoint
+from gcsa_hloc.report import plot_retrieval, retrieval_table
 
 
 def test_retrieval_metrics_hand_computed():
@@ -55,7 +61,7 @@ def test_pose_errors_and_recall():
     np.testing.assert_allclose(trans[:3], [0.05, 0.05, 0.5], atol=1e-9)
     assert np.isinf(rot[3]) and np.isinf(trans[3])
     rec = pose_recall(rot, trans)
-    assert rec == {"(1deg, 0.1m)": 0.25, "(5deg, 1m)": 0.75}
+    assert rec == {"1deg_10cm": 0.25, "5deg_1m": 0.75}
 
 
 def _write_gt(path, topk, labels, q_names, db_names):
@@ -86,10 +92,10 @@ def test_lamar_counting_expands_rigs_to_every_camera():
     np.testing.assert_allclose(expanded[(2, "cam_r")][:3, 3], [3.05, 0, 0])
     rot, trans = lamar_pose_errors(est, gt, rigs)
     assert len(rot) == 7 and np.isinf(trans).sum() == 2
-    assert pose_recall(rot, trans)["(5deg, 1m)"] == pytest.approx(3 / 7)  # frame 2 x 2, phone
+    assert pose_recall(rot, trans)["5deg_1m"] == pytest.approx(3 / 7)  # frame 2 x 2, phone
     # per image present (frame 1: both cameras, frame 2: cam_l only, frame 3: cam_r only)
     images = {k: v for k, v in expanded.items() if k not in {(2, "cam_r"), (3, "cam_l")}}
-    per_image = pose_recall(*pose_errors(expand_rigs(est, rigs), images))["(5deg, 1m)"]
+    per_image = pose_recall(*pose_errors(expand_rigs(est, rigs), images))["5deg_1m"]
     assert per_image == pytest.approx(2 / 5)
 
 
@@ -113,10 +119,6 @@ def test_labels_checked_against_descriptors(tmp_path):
 
 
 def test_compare_table_and_plot(tmp_path):
-    import torch
-
-    from gcsa_hloc.evaluate import Split, Table, compare, format_table, plot
-
     # 2 queries, 4 candidates; relevant ones at initial ranks 3 and 2
     split = Split("toy", torch.tensor([4, 5]), torch.tensor([[0, 1, 2, 3], [0, 1, 2, 3]]),
                   torch.tensor([[0, 0, 1, 0], [0, 1, 0, 0]], dtype=torch.bool),
@@ -134,18 +136,13 @@ def test_compare_table_and_plot(tmp_path):
     assert results["none"]["mAP@5"] == pytest.approx((1 / 3 + 1 / 2) / 2)
     assert results["third first"]["mAP@1"] == 0.5  # relevant at ranks 1 and 3
     assert results["third first"]["mAP@5"] == pytest.approx((1 + 1 / 3) / 2)
-    text = format_table(results)
+    text = retrieval_table(results, METRIC_NAMES)
     assert text.splitlines()[0].startswith("Method") and "third first" in text
-    plot(results, tmp_path / "chart.png", "toy")
+    plot_retrieval(tmp_path / "chart.png", results, METRIC_NAMES, "toy")
     assert (tmp_path / "chart.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_cli_compares_registered_rerankers(tmp_path, capsys):
-    import torch
-
-    from gcsa_hloc import evaluate
-    from gcsa_hloc.model import GCSA, save_checkpoint
-
     rng = np.random.default_rng(0)
     db = np.array([f"map/raw_data/{i}.jpg" for i in range(30)])
     q = np.array([f"query_val_phone/raw_data/{i}.jpg" for i in range(6)])

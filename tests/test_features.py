@@ -8,7 +8,7 @@ import pytest
 
 from gcsa_hloc import features
 from gcsa_hloc.capture import Capture
-from gcsa_hloc.io import list_h5_names, read_keypoints, read_local_features
+from gcsa_hloc.io import list_h5_names, read_features, read_keypoints
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +37,7 @@ def test_hloc_layout(images, extracted):
     assert list_h5_names(path) == sorted(names[:2])
     for name in names[:2]:
         h, w = cv2.imread(str(root / name)).shape[:2]
-        f = read_local_features(path, name)
+        f = read_features(path, name)
         n = len(f["keypoints"])
         assert 50 < n <= 512
         assert f["keypoints"].dtype == np.float32 and f["keypoints"].shape == (n, 2)
@@ -46,7 +46,7 @@ def test_hloc_layout(images, extracted):
                                    1, atol=1e-2)
         assert f["keypoint_scores"].shape == (n,)
         assert f["image_size"].dtype == np.int64 and f["image_size"].tolist() == [w, h]
-        kp, unc = read_keypoints(path, name, return_uncertainty=True)
+        kp, unc = read_keypoints(path, [name])[name]
         assert unc == 1.0
         assert kp.min() >= -0.5 and np.all(kp.max(0) <= [w - 0.5, h - 0.5])
         assert kp[:, 0].max() > 0.8 * w and kp[:, 1].max() > 0.8 * h  # original resolution
@@ -64,7 +64,7 @@ def test_existing_images_are_skipped(images, extracted, tmp_path, monkeypatch):
     root, names = images
     path = tmp_path / "feats.h5"
     shutil.copy(extracted[0], path)
-    before = read_local_features(path, names[0])
+    before = read_features(path, names[0])
     calls = []
     original = features.extract_image
     monkeypatch.setattr(features, "extract_image",
@@ -72,7 +72,7 @@ def test_existing_images_are_skipped(images, extracted, tmp_path, monkeypatch):
     features.main("aliked-n16", root, image_list=names, feature_path=path)
     assert len(calls) == 1  # only the new image
     assert list_h5_names(path) == sorted(names)
-    after = read_local_features(path, names[0])
+    after = read_features(path, names[0])
     for k in before:
         np.testing.assert_array_equal(before[k], after[k])
     features.main("aliked-n16", root, image_list=names, feature_path=path)
@@ -83,7 +83,7 @@ def test_resize_max_shrinks_and_scales_back(images, tmp_path):
     root, names = images
     conf = {**features.confs["aliked-n16"], "preprocessing": {"resize_max": 160}}
     path = features.main(conf, root, image_list=names[:1], feature_path=tmp_path / "f.h5")
-    kp, unc = read_keypoints(path, names[0], return_uncertainty=True)
+    kp, unc = read_keypoints(path, [names[0]])[names[0]]
     assert unc == pytest.approx(2.0)
     assert kp[:, 0].max() > 200  # original 320 px coordinates
     image = np.zeros((240, 320, 3), np.uint8)
@@ -122,5 +122,5 @@ def test_disk_conf(images, tmp_path):
     root, names = images
     conf = {**features.confs["disk"], "model": {"name": "disk", "max_num_keypoints": 64}}
     path = features.main(conf, root, image_list=names[2:], feature_path=tmp_path / "d.h5")
-    f = read_local_features(path, names[2])
+    f = read_features(path, names[2])
     assert f["descriptors"].shape == (128, 64) and f["keypoint_scores"].shape == (64,)

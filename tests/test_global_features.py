@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from gcsa_hloc import global_features
-from gcsa_hloc.io import FormatError, list_h5_names, read_global_descriptors
+from gcsa_hloc.errors import FormatError
+from gcsa_hloc.io import list_h5_names, read_global_descriptors
 
 CONF = {**global_features.confs["vlad"], "num_clusters": 4, "iterations": 20}
 

@@ -8,8 +8,10 @@ import pytest
 
 from gcsa_hloc import ground_truth, synthetic
 from gcsa_hloc.capture import Capture
-from gcsa_hloc.geometry import fundamental_matrix, invert_pose
-from gcsa_hloc.io import FormatError, names_to_pair, write_global_descriptors
+from gcsa_hloc.geometry import (flat_sampson_errors, fundamental_matrix, ideal_pixels,
+                                invert_pose)
+from gcsa_hloc.errors import FormatError
+from gcsa_hloc.io import names_to_pair, write_global_descriptors
 
 from helpers import CAMERA, look_at, shared_features  # noqa: E402
 
@@ -31,8 +33,7 @@ def two_views():
 
 def _errors(T0, T1, x0, x1, camera=CAMERA):
     K = camera.calibration_matrix()[None]
-    return ground_truth.flat_sampson_errors(K, K, T0[None], T1[None], np.zeros(len(x0), int),
-                                            x0, x1)
+    return flat_sampson_errors(K, K, T0[None], T1[None], np.zeros(len(x0), int), x0, x1)
 
 
 def test_exact_correspondences_have_zero_error(two_views):
@@ -65,13 +66,13 @@ def test_distorted_camera_is_undistorted():
     T0 = look_at(np.array([0.0, 0.0, 1.4]), [0.1, 4, 1.5])
     T1 = look_at(np.array([1.2, 0.5, 1.7]), [-0.3, 4, 1.2])
     x0, x1 = project(camera, T0, X) - 0.5, project(camera, T1, X) - 0.5  # hloc convention
-    K, u0 = ground_truth.ideal_pixels(camera, x0)
-    _, u1 = ground_truth.ideal_pixels(camera, x1)
-    eps = ground_truth.flat_sampson_errors(K[None], K[None], T0[None], T1[None],
-                                           np.zeros(len(X), int), u0, u1)
+    K, u0 = ideal_pixels(camera, x0)
+    _, u1 = ideal_pixels(camera, x1)
+    eps = flat_sampson_errors(K[None], K[None], T0[None], T1[None], np.zeros(len(X), int),
+                              u0, u1)
     assert eps.max() < 1e-8
-    raw = ground_truth.flat_sampson_errors(K[None], K[None], T0[None], T1[None],
-                                           np.zeros(len(X), int), x0 + 0.5, x1 + 0.5)
+    raw = flat_sampson_errors(K[None], K[None], T0[None], T1[None], np.zeros(len(X), int),
+                              x0 + 0.5, x1 + 0.5)
     assert raw.max() > 1e-2  # distortion matters here
 
 

@@ -8,8 +8,7 @@ import pytest
 from gcsa_hloc import features, hloc_export
 from gcsa_hloc.capture import Capture
 from gcsa_hloc.evaluate import pose_errors
-from gcsa_hloc.io import pairs_to_retrieval, read_pairs
-from gcsa_hloc.localize import read_results
+from gcsa_hloc.io import pairs_to_retrieval, read_pairs, read_results
 from gcsa_hloc.model import read_checkpoint
 from pipelines import hloc_example
 
@@ -34,7 +33,7 @@ def run(tiny_scene, tmp_path_factory):
     return dataset, outputs, report
 
 
-def overall(report: dict, reranker: str, k: int, threshold: str = "(5deg, 1m)") -> float:
+def overall(report: dict, reranker: str, k: int, threshold: str = "5deg_1m") -> float:
     """Recall over all query sessions together."""
     sessions = report[reranker][k].values()
     return sum(s[threshold] * s["num_queries"] for s in sessions) / sum(
@@ -52,7 +51,7 @@ def test_localizes(run):
         assert set(report[reranker][10]) == {"query_val_hololens", "query_val_phone"}
         assert overall(report, reranker, 10) >= 60.0, report[reranker]
         assert overall(report, reranker, 1) >= 30.0, report[reranker]
-        assert overall(report, reranker, 10, "(1deg, 0.1m)") >= 40.0, report[reranker]
+        assert overall(report, reranker, 10, "1deg_10cm") >= 40.0, report[reranker]
         results = read_results(outputs / f"results-{reranker}10.txt")
         assert set(results) <= set(read_results(dataset / hloc_export.QUERY_GT))
 

@@ -10,7 +10,7 @@ import pytest
 from gcsa_hloc import hloc_export
 from gcsa_hloc.capture import Capture
 from gcsa_hloc.errors import UnknownNameError
-from gcsa_hloc.localize import read_results
+from gcsa_hloc.io import read_results
 
 
 def hloc_query_list(path: Path) -> list[tuple[str, pycolmap.Camera]]:

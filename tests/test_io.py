@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from gcsa_hloc import io
+from gcsa_hloc.errors import FormatError
 
 
 def test_global_descriptors_roundtrip_nested_names(tmp_path):
@@ -52,12 +53,12 @@ def test_pairs_roundtrip_and_errors(tmp_path):
     assert io.pairs_to_retrieval(pairs) == {"q/1.jpg": ["db/2.jpg", "db/3.jpg"], "q/2.jpg": ["db/2.jpg"]}
     bad = tmp_path / "bad.txt"
     bad.write_text("a b\n\nc d\n")
-    with pytest.raises(io.FormatError, match=r"bad.txt:2: expected two image names"):
+    with pytest.raises(FormatError, match=r"bad.txt:2: expected two image names"):
         io.read_pairs(bad)
     bad.write_text("a b\nc d 0.5\n")
-    with pytest.raises(io.FormatError, match=r"bad.txt:2: .*3 token"):
+    with pytest.raises(FormatError, match=r"bad.txt:2: .*3 token"):
         io.read_pairs(bad)
-    with pytest.raises(io.FormatError, match="spaces"):
+    with pytest.raises(FormatError, match="spaces"):
         io.write_pairs(tmp_path / "x.txt", [("a b", "c")])
     assert not (tmp_path / "x.txt").exists()
 
@@ -109,7 +110,7 @@ def test_read_global_descriptors_uses_listed_names_and_checks_shapes(tmp_path, m
     desc = np.arange(12, dtype=np.float16).reshape(3, 4)
     io.write_global_descriptors(path, ["a", "b/c", "d"], desc, as_half=True)
     listed = {path: io.list_h5_names(path)}
-    monkeypatch.setattr(io, "list_h5_names", lambda p: pytest.fail("listed again"))
+    monkeypatch.setattr(io.features, "list_h5_names", lambda p: pytest.fail("listed again"))
     names, got = io.read_global_descriptors(path, ["d", "a"], listed=listed)
     assert names == ["d", "a"] and got.dtype == np.float32
     np.testing.assert_array_equal(got, desc[[2, 0]].astype(np.float32))
@@ -117,14 +118,14 @@ def test_read_global_descriptors_uses_listed_names_and_checks_shapes(tmp_path, m
     with h5py.File(path, "a") as fd:
         del fd["b/c/global_descriptor"]
         fd["b/c/global_descriptor"] = np.zeros((1, 4), np.float32)  # hloc's (1, D) pitfall
-    with pytest.raises(io.FormatError, match=r"1-D of one size, found shapes \[\(1, 4\), \(4,\)\]"):
+    with pytest.raises(FormatError, match=r"1-D of one size, found shapes \[\(1, 4\), \(4,\)\]"):
         io.read_global_descriptors(path)
 
 
 @pytest.mark.parametrize("bad", [("a\tb", "c"), ("a", "c "), ("", "c"), ("a", "b\nc")])
 def test_write_pairs_names_the_bad_pair(tmp_path, bad):
     good = [("q/1.jpg", "db/2.jpg")] * 3
-    with pytest.raises(io.FormatError, match=f"spaces: {re.escape(repr(bad[0]))} {re.escape(repr(bad[1]))}"):
+    with pytest.raises(FormatError, match=f"spaces: {re.escape(repr(bad[0]))} {re.escape(repr(bad[1]))}"):
         io.write_pairs(tmp_path / "x.txt", [*good, bad, *good])
     assert not (tmp_path / "x.txt").exists()
     io.write_pairs(tmp_path / "ok.txt", good)
@@ -161,5 +162,45 @@ def test_model_image_names_from_images_file_alone(tmp_path):
                 other.unlink()
         assert sorted(read_model_image_names(folder)) == names, fmt
     (tmp_path / "txt" / "images.txt").write_text("# comment\n1 1 0 0 0 0 0 0 1\n\n")
-    with pytest.raises(io.FormatError, match=r"images.txt:2: expected .IMAGE_ID"):
+    with pytest.raises(FormatError, match=r"images.txt:2: expected .IMAGE_ID"):
         read_model_image_names(tmp_path / "txt")
+
+
+def test_local_feature_readers_check_and_default_uncertainty(tmp_path):
+    path = tmp_path / "features.h5"
+    with h5py.File(path, "w") as fd:
+        for name, unc in (("q/a.jpg", 2.0), ("db/b.jpg", None)):
+            fd[f"{name}/keypoints"] = np.array([[0, 0], [9.5, 4.5]], np.float32)
+            fd[f"{name}/descriptors"] = np.ones((4, 2), np.float16)
+            fd[f"{name}/image_size"] = np.array([10, 5], np.int64)
+            if unc is not None:
+                fd[f"{name}/keypoints"].attrs["uncertainty"] = unc
+        fd["db/out.jpg/keypoints"] = np.array([[10.5, 0]], np.float32)
+        fd["db/out.jpg/descriptors"] = np.ones((4, 2), np.float16)  # 2 descriptors, 1 keypoint
+        fd["db/out.jpg/image_size"] = np.array([10, 5], np.int64)
+    kps = io.read_keypoints(path, ["q/a.jpg", "db/b.jpg"])
+    assert [u for _, u in kps.values()] == [2.0, 1.0]  # hloc's default uncertainty
+    assert all(kp.dtype == np.float64 and kp.shape == (2, 2) for kp, _ in kps.values())
+    feats = io.read_features(path, "q/a.jpg")
+    assert feats["descriptors"].dtype == np.float16 and feats["image_size"].tolist() == [10, 5]
+    with pytest.raises(FormatError, match=r"db/out.jpg in .*1 keypoint\(s\) outside the 10x5"):
+        io.read_keypoints(path, ["db/out.jpg"])
+    with pytest.raises(KeyError, match="q/none.jpg is not in the features file"):
+        io.read_features(path, "q/none.jpg")
+
+
+def test_matches_flat_follow_pair_orientation_and_min_score(tmp_path):
+    path = tmp_path / "matches.h5"
+    with h5py.File(path, "w") as fd:
+        grp = fd.create_group(io.names_to_pair("q/a.jpg", "db/b.jpg"))
+        grp.create_dataset("matches0", data=np.array([2, -1, 0], np.int16))
+        grp.create_dataset("matching_scores0", data=np.array([0.9, 0, 0.5], np.float16))
+    pairs = [("q/a.jpg", "db/b.jpg"), ("db/b.jpg", "q/a.jpg")]
+    owner, idx0, idx1, scores = io.read_matches_flat(path, pairs)
+    assert owner.tolist() == [0, 0, 1, 1]
+    assert idx0.tolist() == [0, 2, 2, 0] and idx1.tolist() == [2, 0, 0, 2]
+    assert scores.dtype == np.float32
+    owner, idx0, _, _ = io.read_matches_flat(path, pairs[:1], min_score=0.6)
+    assert owner.tolist() == [0] and idx0.tolist() == [0]
+    assert all(len(x) == 0 for x in io.read_matches_flat(path, []))
+    assert io.unique_pairs([("a", "b"), ("b", "a"), ("a", "c")]) == [("a", "b"), ("a", "c")]

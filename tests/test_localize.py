@@ -4,12 +4,13 @@ import numpy as np
 import pycolmap
 import pytest
 
-from gcsa_hloc import localize, matching, synthetic
+from gcsa_hloc import localize, matching, synthetic, triangulation
 from gcsa_hloc.capture import Capture
-from gcsa_hloc.localize import reconstruction_from_images
+from gcsa_hloc.triangulation import reconstruction_from_images
 from gcsa_hloc.geometry import invert_pose, pose_matrix, rotation_error_deg
 from gcsa_hloc.ground_truth import MIN_SCORE, score_pairs
-from gcsa_hloc.io import FormatError, names_to_pair, write_pairs
+from gcsa_hloc.errors import FormatError
+from gcsa_hloc.io import names_to_pair, write_pairs
 
 from helpers import CAMERA, look_at, shared_features, write_projected_keypoints  # noqa: E402
 
@@ -79,8 +80,9 @@ def reprojection_errors(rec: pycolmap.Reconstruction) -> np.ndarray:
 
 
 def test_triangulation_of_exact_matches(exact):
-    rec = localize.triangulate(exact["root"] / "sfm", exact["rec"], exact["root"],
-                               exact["root"] / "pairs-map.txt", exact["feats"], exact["matches"])
+    rec = triangulation.triangulate(exact["root"] / "sfm", exact["rec"], exact["root"],
+                                    exact["root"] / "pairs-map.txt", exact["feats"],
+                                    exact["matches"])
     assert rec.num_points3D() == len(exact["X"])
     assert np.median(reprojection_errors(rec)) < 1e-3
     xyz = np.array([p.xyz for p in rec.points3D.values()])
@@ -93,8 +95,9 @@ def test_triangulation_of_exact_matches(exact):
 
 
 def test_localize_single_and_rig(exact):
-    rec = localize.triangulate(exact["root"] / "sfm", exact["rec"], exact["root"],
-                               exact["root"] / "pairs-map.txt", exact["feats"], exact["matches"])
+    rec = triangulation.triangulate(exact["root"] / "sfm", exact["rec"], exact["root"],
+                                    exact["root"] / "pairs-map.txt", exact["feats"],
+                                    exact["matches"])
     for rig in (False, True):
         res = localize.localize(rec, exact["queries"], exact["retrieval"], exact["feats"],
                                 exact["matches"], rig=rig)
@@ -107,8 +110,9 @@ def test_localize_single_and_rig(exact):
 
 
 def test_results_and_lamar_files(exact):
-    rec = localize.triangulate(exact["root"] / "sfm", exact["rec"], exact["root"],
-                               exact["root"] / "pairs-map.txt", exact["feats"], exact["matches"])
+    rec = triangulation.triangulate(exact["root"] / "sfm", exact["rec"], exact["root"],
+                                    exact["root"] / "pairs-map.txt", exact["feats"],
+                                    exact["matches"])
     retrieval = exact["root"] / "pairs-loc.txt"
     write_pairs(retrieval, [(q, d) for q, dbs in exact["retrieval"].items() for d in dbs])
     results, lamar = exact["root"] / "results.txt", exact["root"] / "poses.txt"
@@ -131,8 +135,9 @@ def test_results_and_lamar_files(exact):
 
 def test_per_camera_rig_poses_to_lamar(exact):
     """Per-camera mode writes the rig pose from its best camera."""
-    rec = localize.triangulate(exact["root"] / "sfm", exact["rec"], exact["root"],
-                               exact["root"] / "pairs-map.txt", exact["feats"], exact["matches"])
+    rec = triangulation.triangulate(exact["root"] / "sfm", exact["rec"], exact["root"],
+                                    exact["root"] / "pairs-map.txt", exact["feats"],
+                                    exact["matches"])
     res = localize.localize(rec, exact["queries"], exact["retrieval"], exact["feats"],
                             exact["matches"], rig=False)
     poses = localize.lamar_poses(res, exact["queries"])
@@ -140,8 +145,9 @@ def test_per_camera_rig_poses_to_lamar(exact):
 
 
 def test_failed_query_gets_no_pose(exact):
-    rec = localize.triangulate(exact["root"] / "sfm", exact["rec"], exact["root"],
-                               exact["root"] / "pairs-map.txt", exact["feats"], exact["matches"])
+    rec = triangulation.triangulate(exact["root"] / "sfm", exact["rec"], exact["root"],
+                                    exact["root"] / "pairs-map.txt", exact["feats"],
+                                    exact["matches"])
     with h5py.File(exact["matches"], "a") as fd:  # the phone query loses all its matches
         for d in exact["retrieval"]["q/phone.jpg"]:
             key = names_to_pair(*sorted((d, "q/phone.jpg")))
@@ -173,8 +179,8 @@ def test_bad_queries_file_and_pairs(exact, tmp_path):
     pairs = tmp_path / "pairs.txt"
     write_pairs(pairs, [("map/0.jpg", "map/missing.jpg")])
     with pytest.raises(KeyError, match="map/missing.jpg"):
-        localize.triangulate(tmp_path / "sfm", exact["rec"], tmp_path, pairs, exact["feats"],
-                             exact["matches"])
+        triangulation.triangulate(tmp_path / "sfm", exact["rec"], tmp_path, pairs, exact["feats"],
+                                  exact["matches"])
     assert not (tmp_path / "sfm").exists()
 
 
@@ -234,8 +240,8 @@ def test_held_out_map_images_localize(room):
         pairs = room["out"] / "pairs-map.txt"
         write_pairs(pairs, [p for p in room["pairs"] if held not in p])
         ref = reconstruction_from_images([room["records"][n] for n in rest])
-        rec = localize.triangulate(room["out"] / "sfm", ref, room["cap"].sessions_dir, pairs,
-                                   room["feats"], room["matches"])
+        rec = triangulation.triangulate(room["out"] / "sfm", ref, room["cap"].sessions_dir, pairs,
+                                        room["feats"], room["matches"])
         assert np.median(reprojection_errors(rec)) < 1.5
         for im in rec.images.values():  # the known poses stayed fixed
             gt = invert_pose(room["records"][im.name].cam_to_world)[:3]
@@ -249,7 +255,7 @@ def test_held_out_map_images_localize(room):
 
 
 def test_results_file_roundtrip_and_bad_line(tmp_path):
-    from gcsa_hloc.localize import read_results, write_results
+    from gcsa_hloc.io import read_results, write_results
 
     T = look_at(np.array([1.0, 2.0, 1.5]), np.array([4.0, 0.5, 1.2]))
     path = tmp_path / "results.txt"

@@ -6,7 +6,7 @@ import pytest
 
 from gcsa_hloc import localize
 from gcsa_hloc.geometry import invert_pose, pose_matrix
-from gcsa_hloc.io import names_to_pair, write_pairs
+from gcsa_hloc.io import names_to_pair, read_results, write_pairs
 
 from helpers import CAMERA, look_at, write_projected_keypoints  # noqa: E402
 
@@ -161,7 +161,7 @@ def test_cli_flag(look_alike):
                            (["--covisibility_clustering"], gt)):
         results = root / f"results{len(flag)}.txt"
         localize.cli([*base, "--results", str(results), *flag])
-        assert centre_error(localize.read_results(results)["q/phone.jpg"], expected) < 1e-4
+        assert centre_error(read_results(results)["q/phone.jpg"], expected) < 1e-4
 
 
 def test_cluster_by_rank_follows_the_retrieval_order(look_alike):

@@ -5,9 +5,10 @@ import h5py
 import numpy as np
 import pytest
 
-from gcsa_hloc import features, ground_truth, matching, synthetic
+from gcsa_hloc import ground_truth, matching, synthetic
 from gcsa_hloc.capture import Capture
-from gcsa_hloc.io import FormatError, names_to_pair, read_matches, write_pairs
+from gcsa_hloc.errors import FormatError
+from gcsa_hloc.io import names_to_pair, read_keypoints, read_matches, write_pairs
 
 from helpers import shared_features  # noqa: E402
 
@@ -163,7 +164,7 @@ def test_lightglue_on_tiny_scene(tiny_scene, tmp_path_factory, tmp_path):
     write_pairs(tmp_path / "best.txt", best)
     lg = matching.main("aliked+lightglue", tmp_path / "best.txt", feats,
                        matches=tmp_path / "lg.h5")
-    kps = features.read_keypoints(feats, names)
+    kps = read_keypoints(feats, names)
     owner, _, _, eps2 = ground_truth.match_sampson_errors(best, lg, kps, cams, poses)
     for i in range(len(best)):
         e = eps2[owner == i]

@@ -65,6 +65,19 @@ def test_none_equals_brute_force_and_hloc_format(files):
     assert [line.split()[0] for line in lines] == sorted(line.split()[0] for line in lines)
 
 
+def test_none_scores_are_the_retrieval_similarities(files):
+    """`none` runs through the registry like every re-ranker and writes hloc's top-k with the
+    retrieval's own dot products as scores."""
+    out, scores = files["dir"] / "pairs.txt", files["dir"] / "scores.txt"
+    main(files["path"], out, 7, query_prefix="query/", db_prefix="db/", reranker="none",
+         num_candidates=30, scores=scores)
+    ref = brute_force(files["desc"][60:], files["queries"], files["desc"][:60], files["db"], 7)
+    assert by_query(out) == ref
+    desc = dict(zip([*files["db"], *files["queries"]], files["desc"]))
+    for q, r, s in (line.split() for line in scores.read_text().splitlines()):
+        assert float(s) == pytest.approx(float(desc[q] @ desc[r]), abs=1e-6)
+
+
 def test_map_to_map_drops_self_pairs_and_negative_scores(files):
     out = files["dir"] / "db.txt"
     main(files["path"], out, 80, db_prefix="db/", query_prefix="db/", reranker="none")
@@ -286,7 +299,7 @@ def test_each_descriptor_file_is_listed_once(files, monkeypatch):
         calls.append(Path(path))
         return listing(path)
 
-    monkeypatch.setattr(io, "list_h5_names", counted)
+    monkeypatch.setattr(io.features, "list_h5_names", counted)
     monkeypatch.setattr(pairs_from_gcsa, "list_h5_names", counted)
     main(files["path"], files["dir"] / "p.txt", 5, query_prefix="query/", db_prefix="db/", reranker="none")
     assert calls == [files["path"]]

@@ -13,12 +13,13 @@ import pytest
 
 from gcsa_hloc import synthetic
 from gcsa_hloc.capture import Capture
-from gcsa_hloc.evaluate import load_labels
+from gcsa_hloc.evaluate import POSE_THRESHOLDS
 from gcsa_hloc.io import find_pair, list_h5_names, pairs_to_retrieval, read_global_descriptors, read_pairs
+from gcsa_hloc.labels import load_labels
+from gcsa_hloc.report import localization_table
 from gcsa_hloc.model import GCSA, save_checkpoint
 from gcsa_hloc.rerank import RERANKERS
 from pipelines import compare_rerankers, lamar_localize
-from pipelines.report import format_table
 
 from helpers import PIPELINE_ARGS
 
@@ -87,7 +88,7 @@ def test_pose_recall_counted_as_lamar_counts_it(run):
         assert mine["hololens"]["num_queries"] == images
         assert lamar["phone"] == mine["phone"]  # single cameras count the same either way
         assert per_image["rerankers"][name]["poses"] == results["rerankers"][name]["poses"]
-    assert "LaMAR's counting" in format_table(results)
+    assert "LaMAR's counting" in localization_table(results, POSE_THRESHOLDS)
 
 
 def test_same_command_same_numbers(run, tmp_path):

@@ -32,6 +32,7 @@ def test_none_keeps_the_initial_order():
     order, scores = get_reranker("none").rerank(q, c)
     assert order.tolist() == [list(range(5))] * 3
     assert torch.allclose(scores, torch.einsum("bnd,bd->bn", c, q))
+    assert [name for name, cls in RERANKERS.items() if cls.keeps_order] == ["none"]
 
 
 @pytest.mark.parametrize("name", ["aqe", "alpha_qe"])

@@ -11,7 +11,7 @@ import torch
 
 from gcsa_hloc import side_info
 from gcsa_hloc.capture import Capture, ImageRecord, RadioMeasurements
-from gcsa_hloc.localize import reconstruction_from_images
+from gcsa_hloc.triangulation import reconstruction_from_images
 from gcsa_hloc.geometry import camera_heading
 from gcsa_hloc.side_info import DELTA_MAX, load_side_info, radio_descriptors, radio_distance
 

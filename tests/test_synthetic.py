@@ -278,7 +278,7 @@ def test_every_cli_flag_reaches_the_parameters(monkeypatch, tmp_path):
         seen.update(synthetic.resolve_params(preset, **overrides), root=root, seed=seed)
         return root
 
-    monkeypatch.setattr(synthetic, "generate", fake_generate)
+    monkeypatch.setattr(synthetic.scene, "generate", fake_generate)
     defaults = synthetic.PRESETS["default"]
     argv = ["--output", str(tmp_path), "--preset", "tiny", "--seed", "7"]
     expected = {}

@@ -9,14 +9,15 @@ import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
 
-from gcsa_hloc import side_info, train
-from gcsa_hloc.evaluate import load_table, retrieval_metrics
+from gcsa_hloc import labels, train, train_conf
+from gcsa_hloc.evaluate import retrieval_metrics
 from gcsa_hloc.io import write_global_descriptors
+from gcsa_hloc.labels import load_table
 from gcsa_hloc.model import GCSA, load_checkpoint, read_checkpoint, save_checkpoint
 from gcsa_hloc.side_info import DELTA_MAX, SideInfo
 
 D = 16
-CONF = {**train.CONFS["cpu"], "K1": 15, "proj_dim": 8, "epochs1": 4, "K": 15, "L": 15,
+CONF = {**train_conf.CONFS["cpu"], "K1": 15, "proj_dim": 8, "epochs1": 4, "K": 15, "L": 15,
         "output_dim": 32, "num_heads": 2, "epochs": 3, "batch_size": 16, "lr": 1e-2,
         "input_dropout": 0.0, "attn_dropout": 0.0, "radio_dropout": 0.0,
         "affinities": ["radio"], "val_batch_size": 64}
@@ -88,7 +89,7 @@ def side_from_clusters(monkeypatch):
         cl = np.load(Path(path).parent / "clusters.npy")
         return toy_side_info(names, cl[[int(n[-8:-4]) for n in names]])
 
-    monkeypatch.setattr(side_info, "load_side_info", load)
+    monkeypatch.setattr(labels, "load_side_info", load)
 
 
 def _run(root, out, conf=CONF, **kw):
@@ -214,9 +215,60 @@ def test_cli_flags_override_conf():
     args = train.parse_args(["--train", "t.npz", "--val", "v.npz", "--global_descriptors", "d.h5",
                              "--output", "o", "--conf", "lamar", "--K", "63", "--amp", "false",
                              "--lr", "0.001", "--affinities"])
-    conf = train.conf_from_args(args)
+    conf = train_conf.conf_from_args(args)
     assert conf["K"] == 63 and conf["amp"] is False and conf["lr"] == 1e-3
     assert conf["affinities"] == [] and conf["L"] == 127
+
+
+# the flat form of the `tiny` conf as checkpoints and pipeline steps stored it before the confs
+# were typed (entries and order): it must keep resolving and round-tripping unchanged
+STORED_TINY = {
+    "affinities": ["positional-db", "radio"], "affinity_conf": {}, "K1": 15, "proj_dim": 64,
+    "input_dropout1": 0.2, "weight_decay1": 0.0, "epochs1": 2, "K": 15, "L": 15,
+    "output_dim": 32, "num_heads": 2, "num_layers": 1, "input_dropout": 0.1, "attn_dropout": 0.1,
+    "radio_dropout": 0.3, "weight_decay": 1e-4, "epochs": 3, "query_radio_dropout": 0.15,
+    "lr": 1e-3, "lr_decay": 0.9, "batch_size": 32, "num_bins": 20, "self_positive": True,
+    "amp": False, "seed": 0, "val_batch_size": 256, "csa_temperature": 2.0, "csa_alpha": 0.5,
+}
+
+
+def test_stored_flat_conf_resolves_and_round_trips():
+    conf = train_conf.TrainConf.from_flat(STORED_TINY)
+    assert conf == train_conf.TrainConf.from_flat(train_conf.CONFS["tiny"])
+    assert conf.affinities == ("positional-db", "radio") and conf.affinity_conf == {}
+    assert conf.stage1 == train_conf.Stage1Conf(K1=15, proj_dim=64, input_dropout=0.2,
+                                                weight_decay=0.0, epochs=2)
+    assert (conf.stage2.K, conf.stage2.L, conf.stage2.input_dropout, conf.stage2.epochs) == (
+        15, 15, 0.1, 3)
+    assert conf.runtime.lr == 1e-3 and conf.runtime.amp is False and conf.runtime.seed == 0
+    assert conf.csa == train_conf.CSAConf(temperature=2.0, alpha=0.5)
+    assert list(conf.flat().items()) == list(STORED_TINY.items())  # entries and order
+    for name, flat in train_conf.CONFS.items():
+        assert list(train_conf.TrainConf.from_flat(flat).flat().items()) == list(flat.items()), name
+
+
+def test_flat_conf_errors_name_the_flag():
+    with pytest.raises(ValueError, match=r"^--L \(99\) must be <= --K \(15\)\.$"):
+        train_conf.TrainConf.from_flat({**STORED_TINY, "L": 99})
+    with pytest.raises(ValueError, match=r"^--attn_dropout must be in \[0, 1\), not 1\.0\.$"):
+        train_conf.TrainConf.from_flat({**STORED_TINY, "attn_dropout": 1.0})
+    with pytest.raises(ValueError, match=r"unknown entries \['K2'\] and lacks \['csa_alpha'\]"):
+        train_conf.TrainConf.from_flat({**{k: v for k, v in STORED_TINY.items()
+                                           if k != "csa_alpha"}, "K2": 3})
+
+
+def test_checkpoints_store_the_flat_conf(toy):
+    """A checkpoint stores the flat conf it was given (as before the confs were typed), so an
+    existing checkpoint of that conf and data is found done."""
+    conf = {**CONF, "affinities": [], "epochs1": 1, "epochs": 1}
+    final = _run(toy, toy / "out", conf)
+    ckpt = read_checkpoint(final)
+    assert list(ckpt["train_conf"].items()) == list(conf.items())
+    assert train_conf.TrainConf.from_flat(ckpt["train_conf"]) == train_conf.TrainConf.from_flat(conf)
+    stage2 = read_checkpoint(toy / "out" / "stage2" / "last.pt")
+    assert stage2["signature"]["conf"] == conf and stage2["signature"]["stage"] == "stage2"
+    mtime = final.stat().st_mtime_ns
+    assert _run(toy, toy / "out", conf) == final and final.stat().st_mtime_ns == mtime
 
 
 # ---- DDP: two gloo processes give the gradients of one process on the same batch ----

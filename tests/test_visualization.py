@@ -7,8 +7,8 @@ import pytest
 
 from gcsa_hloc import visualization as viz
 from gcsa_hloc.capture import Capture
-from gcsa_hloc.evaluate import load_labels
 from gcsa_hloc.io import pairs_to_retrieval, read_pairs
+from gcsa_hloc.labels import load_labels
 from pipelines import lamar_localize
 
 ARGS = ["--reranker", "none", "gcsa", "--matcher", "mnn", "--train_conf", "tiny",

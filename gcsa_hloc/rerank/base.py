@@ -19,7 +19,9 @@ class Reranker:
 
     `needs`: side information it reads, subset of {"pose", "radio", "heading"};
     `needs_query_side`: whether the queries' side information is read too;
-    `min_candidates`: smallest N it works with. Options are checked when it is built: an
+    `min_candidates`: smallest N it works with; `keeps_order`: it returns the candidates in
+    their initial order (`none`), so a caller retrieves no more candidates than it keeps and
+    keeps the retrieval's scores. Options are checked when it is built: an
     unknown one raises UnknownNameError, a value out of range UserError, both naming it.
     """
 
@@ -28,6 +30,7 @@ class Reranker:
     needs: tuple[str, ...] = ()
     needs_query_side = False
     min_candidates = 1
+    keeps_order = False
 
     def __init__(self, conf: dict | None = None, checkpoint=None):
         if conf is not None and not isinstance(conf, dict):

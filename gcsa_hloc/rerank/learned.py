@@ -17,6 +17,7 @@ from torch import Tensor
 from .. import logger
 from ..affinity import NEEDS, batch_affinities, check_conf, check_names, official_conf
 from ..errors import FormatError, UserError
+from ..model import is_official, load_checkpoint
 from .base import Reranker, order_by
 
 
@@ -28,8 +29,6 @@ class GCSAReranker(Reranker):
 
     def __init__(self, conf: dict | None = None, checkpoint: Path | str | None = None):
         super().__init__(conf)
-        from ..model import is_official, load_checkpoint
-
         if checkpoint is None:
             raise UserError(f"Re-ranker {self.name} needs a checkpoint (--checkpoint).")
         self.checkpoint = Path(checkpoint)

@@ -11,6 +11,7 @@ class NoRerank(Reranker):
     """Identity re-ranker; scores are the initial similarities."""
 
     name = "none"
+    keeps_order = True
 
     def rerank(self, query: Tensor, candidates: Tensor, side=None, index=None) -> tuple[Tensor, Tensor]:
         scores = torch.einsum("bnd,bd->bn", candidates.float(), query.float())

@@ -1,118 +1,15 @@
-"""Pose algebra, epipolar geometry (Sampson error) and view-overlap geometry.
+"""View geometry (batched torch): viewing direction, 2D field-of-view (FoV) sector overlap and
+3D frustum intersection.
 
-Poses are 4x4 numpy/torch matrices. LaMAR stores camera-to-world (T_w<-c), COLMAP and hloc
-world-to-camera; the helpers here convert between the two and between quaternion layouts.
+The FoV overlap is GCL / GCSA's positional affinity, computed in closed form for whole blocks of
+pairs; the frustums are LaMAR's test of which map images may see a common part of the scene.
 """
 from __future__ import annotations
 
-import numpy as np
+import math
 
-
-def qvec_to_rotmat(qvec: np.ndarray) -> np.ndarray:
-    """Rotation matrices (..., 3, 3) from Hamilton quaternions (..., 4), scalar first, any norm."""
-    q = np.asarray(qvec, np.float64)
-    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    R = np.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        -1,
-    )
-    return R.reshape(q.shape[:-1] + (3, 3))
-
-
-def rotmat_to_qvec(R: np.ndarray) -> np.ndarray:
-    """Hamilton quaternion (w, x, y, z) with w >= 0 of a rotation matrix (3, 3)."""
-    R = np.asarray(R, np.float64)
-    K = np.array(
-        [
-            [R[0, 0] - R[1, 1] - R[2, 2], 0, 0, 0],
-            [R[1, 0] + R[0, 1], R[1, 1] - R[0, 0] - R[2, 2], 0, 0],
-            [R[2, 0] + R[0, 2], R[2, 1] + R[1, 2], R[2, 2] - R[0, 0] - R[1, 1], 0],
-            [R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1], R[0, 0] + R[1, 1] + R[2, 2]],
-        ]
-    ) / 3.0
-    eigvals, eigvecs = np.linalg.eigh(K)
-    q = eigvecs[[3, 0, 1, 2], np.argmax(eigvals)]
-    return q if q[0] >= 0 else -q
-
-
-def pose_matrix(qvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
-    """4x4 matrix [R(q) | t] from a quaternion (w, x, y, z) and a translation."""
-    T = np.eye(4)
-    T[:3, :3] = qvec_to_rotmat(qvec)
-    T[:3, 3] = tvec
-    return T
-
-
-def pose_to_qvec_tvec(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Quaternion (w, x, y, z) and translation of a 4x4 rigid transform."""
-    return rotmat_to_qvec(T[:3, :3]), np.asarray(T[:3, 3], np.float64)
-
-
-def invert_pose(T: np.ndarray) -> np.ndarray:
-    """Inverse of rigid transforms (..., 4, 4)."""
-    T = np.asarray(T, np.float64)
-    R = T[..., :3, :3]
-    t = T[..., :3, 3]
-    inv = np.zeros_like(T)
-    inv[..., :3, :3] = np.swapaxes(R, -1, -2)
-    inv[..., :3, 3] = -np.einsum("...ji,...j->...i", R, t)
-    inv[..., 3, 3] = 1
-    return inv
-
-
-def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> np.ndarray:
-    """Angle in degrees of R_est^T R_gt, batched over leading axes."""
-    tr = np.einsum("...ji,...ji->...", R_est, R_gt)
-    return np.rad2deg(np.arccos(np.clip((tr - 1) / 2, -1.0, 1.0)))
-
-
-def skew(v: np.ndarray) -> np.ndarray:
-    """Cross-product matrices (..., 3, 3) of vectors (..., 3)."""
-    v = np.asarray(v, np.float64)
-    z = np.zeros(v.shape[:-1])
-    return np.stack(
-        [z, -v[..., 2], v[..., 1], v[..., 2], z, -v[..., 0], -v[..., 1], v[..., 0], z], -1
-    ).reshape(v.shape[:-1] + (3, 3))
-
-
-def fundamental_matrix(
-    K0: np.ndarray, K1: np.ndarray, cam0_to_world: np.ndarray, cam1_to_world: np.ndarray
-) -> np.ndarray:
-    """F with x1^T F x0 = 0 for pixels x0 in camera 0 and x1 in camera 1 (batched).
-
-    F = K1^-T [t]x R K0^-1 with (R, t) the pose of camera 0 in camera 1 (cam1_from_cam0).
-    """
-    rel = invert_pose(cam1_to_world) @ np.asarray(cam0_to_world, np.float64)
-    E = skew(rel[..., :3, 3]) @ rel[..., :3, :3]
-    return np.swapaxes(np.linalg.inv(K1), -1, -2) @ E @ np.linalg.inv(K0)
-
-
-def sampson_error_sq(F: np.ndarray, x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
-    """Squared Sampson distances (..., M) in pixels^2 of correspondences x0 <-> x1 (..., M, 2).
-
-    Pixels must be in the same convention as the intrinsics used to build F.
-    """
-    h0 = np.concatenate([x0, np.ones(x0.shape[:-1] + (1,))], -1)
-    h1 = np.concatenate([x1, np.ones(x1.shape[:-1] + (1,))], -1)
-    Fx0 = np.einsum("...ij,...mj->...mi", F, h0)
-    Ftx1 = np.einsum("...ji,...mj->...mi", F, h1)
-    num = np.einsum("...mi,...mi->...m", h1, Fx0) ** 2
-    den = Fx0[..., 0] ** 2 + Fx0[..., 1] ** 2 + Ftx1[..., 0] ** 2 + Ftx1[..., 1] ** 2
-    return num / np.maximum(den, 1e-12)
-
-
-# ---------------------------------------------------------------------------------------------
-# Viewing direction, 2D field-of-view (FoV) sector overlap and 3D frustum intersection (torch)
-# ---------------------------------------------------------------------------------------------
-import math  # noqa: E402  (the section below is torch based)
-
-import torch  # noqa: E402
-from torch import Tensor  # noqa: E402
+import torch
+from torch import Tensor
 
 
 def camera_heading(cam_to_world: Tensor) -> Tensor:
@@ -226,7 +123,8 @@ def _separated(wx: Tensor, wy: Tensor, cg: Tensor, sg: Tensor, r: float, h: floa
     far = wx * wx + wy * wy > 4 * r * r
     ends_b = ((cg * ch + sg * sh, sg * ch - cg * sh), (cg * ch - sg * sh, sg * ch + cg * sh))
     for nx, ny in ((-sh, ch), (-sh, -ch)):  # a's lines n . x = 0, a inside n . x <= 0
-        ends = torch.minimum(nx * ends_b[0][0] + ny * ends_b[0][1], nx * ends_b[1][0] + ny * ends_b[1][1])
+        ends = torch.minimum(nx * ends_b[0][0] + ny * ends_b[0][1],
+                             nx * ends_b[1][0] + ny * ends_b[1][1])
         reach = torch.where(-(nx * cg + ny * sg) >= ch, -1.0, ends).clamp(max=0)  # min over b's arc
         far |= nx * wx + ny * wy + r * reach > 0
         bx, by = cg * nx - sg * ny, sg * nx + cg * ny  # b's line n_b . (x - w) = 0
@@ -272,7 +170,8 @@ def sector_overlap(
         cg, sg = torch.cos(g), torch.sin(g)
         todo = torch.nonzero(~_separated(x, y, cg, sg, r, h)).flatten()
         if len(todo):
-            out[c0 + todo] = _overlap_in_frame_of_a(x[todo], y[todo], g[todo], cg[todo], sg[todo], r, h)
+            out[c0 + todo] = _overlap_in_frame_of_a(x[todo], y[todo], g[todo], cg[todo],
+                                                    sg[todo], r, h)
     return out.reshape(shape)
 
 

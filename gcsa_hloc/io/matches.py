@@ -1,0 +1,81 @@
+"""hloc's matches files (matches.h5): pair keys, the matches of one pair, all matches of many
+pairs at once (hloc-interface.md §3)."""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import h5py
+import numpy as np
+
+from ..errors import FormatError, UnknownNameError
+from .h5 import opened_h5
+
+
+def names_to_pair(name0: str, name1: str, separator: str = "/") -> str:
+    """hloc's key of a pair in matches.h5."""
+    return separator.join((name0.replace("/", "-"), name1.replace("/", "-")))
+
+
+def names_to_pair_old(name0: str, name1: str) -> str:
+    """hloc's legacy pair key."""
+    return names_to_pair(name0, name1, separator="_")
+
+
+def find_pair(hfile: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
+    """Key of (name0, name1) in an open matches file and whether it is stored reversed;
+    UnknownNameError naming the pair and the file if it is not there."""
+    for key, reverse in (
+        (names_to_pair(name0, name1), False),
+        (names_to_pair(name1, name0), True),
+        (names_to_pair_old(name0, name1), False),
+        (names_to_pair_old(name1, name0), True),
+    ):
+        if key in hfile:
+            return key, reverse
+    raise UnknownNameError(
+        f"Pair ({name0}, {name1}) is not in the matches file {hfile.filename}.")
+
+
+def read_matches(h5: Path | str | h5py.File, name0: str, name1: str
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Matches (K, 2) int64 [idx0, idx1] and their scores (K,), as hloc's get_matches.
+
+    `h5` may be an open file, so that reading many pairs opens it once."""
+    with opened_h5(h5) as fd:
+        key, reverse = find_pair(fd, name0, name1)
+        group = fd[key]
+        dsets = [group.get(k) for k in ("matches0", "matching_scores0")]
+        if not all(isinstance(d, h5py.Dataset) for d in dsets):
+            raise FormatError(f"Pair ({name0}, {name1}) in {fd.filename} lacks the "
+                              "'matches0' / 'matching_scores0' datasets.")
+        matches, scores = (d.__array__() for d in dsets)
+    idx = np.where(matches != -1)[0]
+    matches = np.stack([idx, matches[idx]], -1).astype(np.int64)
+    if reverse:
+        matches = np.flip(matches, -1).copy()
+    return matches, scores[idx]
+
+
+def read_matches_flat(matches: Path, pairs: Sequence[tuple[str, str]], min_score: float | None
+                      = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """All matches of `pairs` concatenated: pair index (T,), idx0 (T,), idx1 (T,), scores (T,).
+
+    Orientation follows each pair as given (reversed keys are flipped, as hloc's get_matches).
+    Reads every pair from one open file; UnknownNameError (a KeyError) naming a pair that is
+    missing.
+    """
+    owner, idx0, idx1, scores = [], [], [], []
+    with opened_h5(matches) as fd:
+        for i, (a, b) in enumerate(pairs):
+            m, s = read_matches(fd, a, b)
+            if min_score is not None:
+                m, s = m[s >= min_score], s[s >= min_score]
+            owner.append(np.full(len(m), i, np.int64))
+            idx0.append(m[:, 0])
+            idx1.append(m[:, 1])
+            scores.append(s.astype(np.float32))
+    if not pairs:
+        empty = np.zeros(0, np.int64)
+        return empty, empty, empty, np.zeros(0, np.float32)
+    return tuple(np.concatenate(x) for x in (owner, idx0, idx1, scores))

@@ -1,0 +1,175 @@
+"""Tables, JSON and plots of results: the localization pipeline's and the re-ranker comparison's.
+
+Every printed table is laid out by one formatter (`Column`, `format_row`, `format_table`). The
+metrics and thresholds themselves are defined in `gcsa_hloc.evaluate` (which prints through
+this module), so they are passed in: this module knows how results look, not what they mean.
+Plots are drawn on a bare matplotlib `Figure` (no pyplot), so writing one neither needs nor
+changes a GUI backend.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from .io import atomic_path
+
+COUNTING = {
+    "lamar": "LaMAR's counting (every queries.txt key, a rig expanded to every camera of "
+             "rigs.txt)",
+    "per query image": "per query image present (--recall_per_image)",
+}
+TOPS = ("top1", "top10")  # the localization table's retrieved-image counts
+
+
+@dataclass(frozen=True)
+class Column:
+    """A column of a text table: title, width, alignment ("<" or ">"), the text before it."""
+
+    title: str
+    width: int = 0
+    align: str = ">"
+    before: str = ""
+
+
+def format_row(columns: Sequence[Column], cells: Sequence[str]) -> str:
+    """One line of `cells` (text) laid out by `columns`."""
+    return "".join(f"{c.before}{cell:{c.align}{c.width}}" for c, cell in zip(columns, cells))
+
+
+def format_header(columns: Sequence[Column]) -> str:
+    """The line of column titles."""
+    return format_row(columns, [c.title for c in columns])
+
+
+def format_table(columns: Sequence[Column], rows: Sequence[Sequence[str]],
+                 notes: Sequence[str] = ()) -> str:
+    """Header, a rule as long as it, one line per row, then the `notes` lines."""
+    header = format_header(columns)
+    return "\n".join([header, "-" * len(header), *(format_row(columns, r) for r in rows), *notes])
+
+
+def pose_label(deg: float, m: float) -> str:
+    """Short label of a pose threshold, e.g. "1°/10cm", "5°/1m"."""
+    return f"{deg:g}°/" + (f"{100 * m:g}cm" if m < 1 else f"{m:g}m")
+
+
+def _percent(value: float | None) -> str:
+    return "-" if value is None else f"{value:.1f}"
+
+
+def localization_table(results: dict, thresholds: Mapping[str, tuple[float, float]]) -> str:
+    """Paper-style text table of a `pipelines.lamar_localize` results dict: per re-ranker and
+    device, top 1 / top 10 recall at `thresholds` (name -> (deg, m), as the results are keyed)
+    and the retrieval metrics of that device's queries; a pooled `all` row of retrieval metrics
+    per re-ranker."""
+    pose = [f"{top} {pose_label(*thresholds[th])}" for top in TOPS for th in thresholds]
+    columns = [Column("re-ranker", 13, "<"), Column("device", 10, "<"), Column("#q", 5),
+               *(Column(title, len(title) + 2) for title in pose), Column("mAP@10", 9),
+               Column("R@10", 8)]
+    rows = []
+    for name, res in results["rerankers"].items():
+        retrieval = res.get("retrieval") or {}
+        per_device = dict(res["localization"])
+        if "all" in retrieval:
+            per_device["all"] = {"num_queries": None}
+        for device, loc in per_device.items():
+            r = retrieval.get(device, {})
+            cells = [loc.get(top, {}).get(th) for top in TOPS for th in thresholds]
+            count = "-" if loc["num_queries"] is None else str(loc["num_queries"])
+            rows.append([name, device, count, *map(_percent, cells), _percent(r.get("map@10")),
+                         _percent(r.get("recall@10"))])
+    counting = COUNTING.get(results.get("pose_counting"))
+    notes = [f"#q, recall: {counting}.",
+             "mAP@10, R@10: the query_val images with a relevant map image; all = pooled."
+             ] if counting else []
+    return format_table(columns, rows, notes)
+
+
+def retrieval_table(results: Mapping[str, Mapping[str, float]], metrics: Sequence[str]) -> str:
+    """The paper's re-ranker comparison: `metrics` (fractions) in percent and the time per
+    query, one row per method."""
+    width = max([len("Method"), *map(len, results)])
+    columns = [Column("Method", width, "<"),
+               *(Column(m, 9, before=" | " if i == 0 else " ") for i, m in enumerate(metrics)),
+               Column("ms/query", 8, before=" | ")]
+    rows = [[label, *(f"{100 * m[k]:.1f}" for k in metrics),
+             f"{m.get('ms_per_query', float('nan')):.2f}"] for label, m in results.items()]
+    return format_table(columns, rows)
+
+
+def write_json(path: Path, results: dict) -> None:
+    """Write the results dict atomically as indented JSON."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(results, indent=2) + "\n")
+
+
+def read_json(path: Path) -> dict | None:
+    """The JSON object `write_json` wrote to `path`, or None if the file holds none (emptied,
+    truncated, not JSON, not an object): callers say what they expected."""
+    try:
+        results = json.loads(Path(path).read_text())
+    except ValueError:  # not JSON, or not UTF-8 text
+        return None
+    return results if isinstance(results, dict) else None
+
+
+def _write_png(fig: Figure, path: Path, dpi: int) -> None:
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=dpi)
+
+
+def plot_retrieval(path: Path, results: Mapping[str, Mapping[str, float]],
+                   metrics: Sequence[str], title: str = "") -> None:
+    """Grouped bar chart of `metrics` (percent) per method, written atomically as PNG."""
+    fig = Figure(figsize=(11, 4.5))
+    ax = fig.subplots()
+    width = 0.8 / max(len(results), 1)
+    x = np.arange(len(metrics))
+    for i, (label, m) in enumerate(results.items()):
+        ax.bar(x + (i - (len(results) - 1) / 2) * width, [100 * m[k] for k in metrics],
+               width, label=label)
+    ax.set_xticks(x, metrics)
+    ax.set_ylabel("%")
+    ax.set_ylim(0, 100)
+    ax.set_title(title)
+    ax.legend(fontsize="small", ncol=min(len(results), 6), loc="upper center",
+              bbox_to_anchor=(0.5, -0.08), frameon=False)
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    _write_png(fig, path, 120)
+
+
+def plot_recall_curves(path: Path, errors: dict, max_translation: float = 5.0) -> None:
+    """PNG of recall (rotation < 5°) against the translation threshold (log scale, 1 cm up to
+    `max_translation`), per device and top-k.
+
+    `errors[reranker][device][topk] = (rotation_deg (Q,), translation_m (Q,))`, inf = failure.
+    """
+    devices = sorted({d for per in errors.values() for d in per})
+    tops = sorted({t for per in errors.values() for d in per.values() for t in d})
+    fig = Figure(figsize=(5 * len(devices), 3.6 * len(tops)))
+    axes = fig.subplots(len(tops), len(devices), squeeze=False)
+    ths = np.geomspace(0.01, max_translation, 201)
+    for i, top in enumerate(tops):
+        for j, device in enumerate(devices):
+            ax = axes[i, j]
+            for name, per in errors.items():
+                if device not in per or top not in per[device]:
+                    continue
+                rot, trans = per[device][top]
+                ok = (rot[None] < 5.0) & (trans[None] < ths[:, None])
+                ax.plot(ths, 100 * ok.mean(1) if len(rot) else 0 * ths, label=name)
+            ax.set_title(f"{device}, {top}")
+            ax.set_xscale("log")
+            ax.set_xlabel("translation threshold [m] (rotation < 5°)")
+            ax.set_ylabel("recall [%]")
+            ax.set_ylim(0, 100)
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    _write_png(fig, path, 110)

@@ -1,0 +1,227 @@
+"""Training confs: the named flat confs and their typed parts.
+
+A training conf is written, passed between steps and stored as one flat dict: the named
+`CONFS`, one CLI flag per entry (`--K1`, `--epochs`, ...), the `train_conf` of a checkpoint
+and the key of the pipeline's training step. `train.main` resolves it once into a `TrainConf`
+(validated, split into what stage 1, stage 2, CSA and the optimisation read) and passes that
+down; `TrainConf.flat()` gives the stored form back, entry for entry and in the same order.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+from dataclasses import dataclass, fields
+from typing import Any
+
+from .affinity import AFFINITIES, check_names
+from .affinity import check_conf as check_affinity_conf
+from .errors import UserError, about, positive
+
+_PAPER = dict(
+    affinities=["positional-db", "radio"],
+    affinity_conf={},  # overrides of affinity.DEFAULT_CONF (FoV radius, ...); LaMAR defaults
+    # stage 1: W alone
+    K1=255, proj_dim=512, input_dropout1=0.2, weight_decay1=0.0, epochs1=10,
+    # stage 2: GNN with W frozen
+    K=127, L=127, output_dim=512, num_heads=8, num_layers=1,
+    input_dropout=0.7, attn_dropout=0.7, radio_dropout=0.7, weight_decay=1e-4, epochs=10,
+    query_radio_dropout=0.0,  # ours: P(a training query loses all its radio), 0 in the paper
+    # both stages
+    lr=1e-4, lr_decay=0.9, batch_size=32, num_bins=20, self_positive=True, amp=True, seed=0,
+    val_batch_size=256,
+    # CSA baseline (--method csa): CSA's temperature and loss weight
+    csa_temperature=2.0, csa_alpha=0.5,
+)
+CONFS: dict[str, dict[str, Any]] = {
+    "lamar": _PAPER,
+    "msls": {
+        **_PAPER, "affinities": ["positional-db", "heading"],
+        "affinity_conf": {"radius": 50.0, "max_dz": None}, "K": 319, "L": 127,
+        "output_dim": 768, "num_heads": 12, "input_dropout": 0.2, "attn_dropout": 0.2,
+        "radio_dropout": 0.0, "weight_decay": 0.0, "epochs": 5,
+    },
+    # The synthetic default on 2 CPU cores. Measured on it (closing note of issue 5): with 360 map
+    # images a learned W (8192 -> 256, 2 M parameters) memorises the map, and as the frozen input
+    # of stage 2 it costs 17 points of query_val mAP@10 (55.1 -> 37.9); so W is the identity here
+    # (proj_dim None: no stage 1) and stage 2 is regularised harder (weight decay 0.05).
+    "cpu": {
+        **_PAPER, "proj_dim": None, "K1": 64, "epochs1": 6,
+        "K": 63, "L": 63, "output_dim": 128, "num_heads": 4,
+        "input_dropout": 0.2, "attn_dropout": 0.2, "radio_dropout": 0.3, "weight_decay": 0.05,
+        "query_radio_dropout": 0.15, "epochs": 12, "lr": 1e-3, "amp": False,
+    },
+    "tiny": {  # tests and smoke runs on the tiny synthetic preset: seconds, not minutes
+        **_PAPER, "K1": 15, "proj_dim": 64, "epochs1": 2,
+        "K": 15, "L": 15, "output_dim": 32, "num_heads": 2,
+        "input_dropout": 0.1, "attn_dropout": 0.1, "radio_dropout": 0.3, "weight_decay": 1e-4,
+        "query_radio_dropout": 0.15, "epochs": 3, "lr": 1e-3, "amp": False,
+    },
+}
+
+
+@dataclass(frozen=True)
+class Stage1Conf:
+    """Stage 1: the projection W alone, a zero-layer GCSA over the top K1 candidates
+    (proj_dim None or the descriptor dimension: W is the identity and stage 1 is skipped)."""
+
+    K1: int
+    proj_dim: int | None
+    input_dropout: float
+    weight_decay: float
+    epochs: int
+
+
+@dataclass(frozen=True)
+class Stage2Conf:
+    """Stage 2 (and CSA's one stage): the GNN over the top K candidates, W frozen."""
+
+    K: int
+    L: int
+    output_dim: int
+    num_heads: int
+    num_layers: int
+    input_dropout: float
+    attn_dropout: float
+    radio_dropout: float
+    weight_decay: float
+    epochs: int
+    query_radio_dropout: float
+
+
+@dataclass(frozen=True)
+class RuntimeConf:
+    """Optimisation, batching and seeding, shared by every stage."""
+
+    lr: float
+    lr_decay: float
+    batch_size: int
+    num_bins: int
+    self_positive: bool
+    amp: bool
+    seed: int
+    val_batch_size: int
+
+
+@dataclass(frozen=True)
+class CSAConf:
+    """The CSA baseline's loss: temperature of the contrastive part and its weight."""
+
+    temperature: float
+    alpha: float
+
+
+@dataclass(frozen=True)
+class TrainConf:
+    """A resolved training conf: the side affinities (and their conf) and one part per stage."""
+
+    affinities: tuple[str, ...]
+    affinity_conf: dict
+    stage1: Stage1Conf
+    stage2: Stage2Conf
+    runtime: RuntimeConf
+    csa: CSAConf
+
+    @classmethod
+    def from_flat(cls, flat: dict[str, Any]) -> TrainConf:
+        """Validate a flat conf (`check_conf`) and split it into its parts."""
+        check_conf(flat)
+        flat = copy.deepcopy(flat)
+        parts = {name: part(**{field: flat[key] for key, (p, field) in FLAT.items() if p == name})
+                 for name, part in PARTS.items()}
+        return cls(affinities=tuple(flat["affinities"]), affinity_conf=flat["affinity_conf"],
+                   **parts)
+
+    def flat(self) -> dict[str, Any]:
+        """The stored form: the flat dict this conf resolves from, entry for entry, in order."""
+        flat = {"affinities": list(self.affinities),
+                "affinity_conf": copy.deepcopy(self.affinity_conf)}
+        flat.update({key: getattr(getattr(self, part), field)
+                     for key, (part, field) in FLAT.items()})
+        return flat
+
+
+PARTS = {"stage1": Stage1Conf, "stage2": Stage2Conf, "runtime": RuntimeConf, "csa": CSAConf}
+# flat entry -> (part, field of the part), after "affinities" and "affinity_conf" and in the
+# order of the stored form; stage 1 and CSA entries carry a suffix or prefix in the flat form
+FLAT: dict[str, tuple[str, str]] = {
+    "K1": ("stage1", "K1"), "proj_dim": ("stage1", "proj_dim"),
+    "input_dropout1": ("stage1", "input_dropout"), "weight_decay1": ("stage1", "weight_decay"),
+    "epochs1": ("stage1", "epochs"),
+    **{f.name: ("stage2", f.name) for f in fields(Stage2Conf)},
+    **{f.name: ("runtime", f.name) for f in fields(RuntimeConf)},
+    "csa_temperature": ("csa", "temperature"), "csa_alpha": ("csa", "alpha"),
+}
+ENTRIES = ("affinities", "affinity_conf", *FLAT)
+
+COUNTS = ("K1", "K", "L", "output_dim", "num_heads", "epochs", "epochs1", "batch_size",
+          "val_batch_size", "num_bins", "lr", "lr_decay")
+DROPOUTS = ("input_dropout1", "input_dropout", "attn_dropout", "radio_dropout",
+            "query_radio_dropout")
+
+
+def check_conf(conf: dict[str, Any]) -> None:
+    """Refuse a flat training conf that cannot train (a UserError naming the flag of the
+    entry, or the entries that are not those of a training conf)."""
+    unknown, missing = sorted(set(conf) - set(ENTRIES)), [k for k in ENTRIES if k not in conf]
+    if unknown or missing:
+        raise UserError(f"The training conf has the unknown entries {unknown} and lacks "
+                        f"{missing}: its entries are those of train_conf.CONFS.")
+    for key in COUNTS:
+        positive(f"--{key}", conf[key])
+    positive("--proj_dim", conf["proj_dim"])
+    positive("--num_layers", conf["num_layers"], zero=True)
+    positive("--weight_decay", conf["weight_decay"], zero=True)
+    positive("--weight_decay1", conf["weight_decay1"], zero=True)
+    for key in DROPOUTS:
+        if not 0 <= conf[key] < 1:
+            raise UserError(f"--{key} must be in [0, 1), not {conf[key]}.")
+    if conf["L"] > conf["K"]:
+        raise UserError(f"--L ({conf['L']}) must be <= --K ({conf['K']}).")
+    if conf["output_dim"] % conf["num_heads"]:
+        raise UserError(f"--output_dim ({conf['output_dim']}) must be divisible by --num_heads "
+                        f"({conf['num_heads']}).")
+    with about("--affinities"):
+        check_names(conf["affinities"])
+    with about("--affinity_conf"):
+        check_affinity_conf(conf["affinity_conf"])
+
+
+def _parse_value(text: str, like: Any) -> Any:
+    if isinstance(like, bool):
+        if text.lower() not in ("true", "false", "1", "0"):
+            raise argparse.ArgumentTypeError(f"expected true/false, got {text!r}")
+        return text.lower() in ("true", "1")
+    return type(like)(text)
+
+
+def _json_dict(text: str) -> dict:
+    try:
+        value = json.loads(text)
+    except ValueError:
+        value = None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON dict, got {text!r}")
+    return value
+
+
+def add_conf_arguments(parser: argparse.ArgumentParser) -> None:
+    """One flag per conf entry, each overriding the named conf (`--conf`) when given."""
+    parser.add_argument("--affinities", nargs="*", choices=AFFINITIES, default=None,
+                        help="side affinities (none = visual only); default from --conf")
+    parser.add_argument("--affinity_conf", type=_json_dict, default=None,
+                        help='JSON overrides of affinity.DEFAULT_CONF, e.g. \'{"radius": 50}\'')
+    for key, value in CONFS["lamar"].items():
+        if key not in ("affinities", "affinity_conf"):
+            parser.add_argument(f"--{key}", type=lambda t, v=value: _parse_value(t, v),
+                                default=None, help=f"conf entry (lamar: {value})")
+
+
+def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The named conf (`args.conf`) with every flag that was given applied on top (flat)."""
+    conf = copy.deepcopy(CONFS[args.conf])
+    for key in conf:
+        value = getattr(args, key, None)
+        if value is not None:
+            conf[key] = list(value) if key == "affinities" else value
+    return conf
