@@ -7,18 +7,21 @@ References (shapely is a benchmark extra, `pip install shapely`):
   early-out defect here), for its time and its own approximation error.
 Cameras: 127 per block in a 30 m x 30 m area (LaMAR-like r = 10 m, 90 degrees, no height cut)
 plus near-coincident apexes and exactly facing / back-to-back pairs. Prints time per block and
-the max absolute error of each method against "shapely fine", measured in one run.
+the max absolute error of each method against "shapely fine", measured in one run, at each
+torch thread count, idle and with a busy second process (`--loads`: its threads).
 
-    python benchmarks/fov_overlap.py [--blocks 2]
+    python benchmarks/fov_overlap.py [--blocks 2] [--threads 1 2] [--loads 0 2]
 """
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import time
 
 import numpy as np
 import torch
+from cpu_load import busy, load_label
 
 from gcsa_hloc.affinity import positional_db
 from gcsa_hloc.geometry import fov_overlap
@@ -59,39 +62,50 @@ def block(seed: int) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     return T, xy, yaw
 
 
-def main(blocks: int = 2) -> None:
-    err = {"ours float32": 0.0, "ours float64": 0.0, "shapely 16": 0.0}
-    t = {"ours float32": [], "ours float64": [], "shapely 16": [], "shapely fine": []}
+def main(blocks: int = 2, threads: tuple[int, ...] = (1, 2), loads: tuple[int, ...] = (0, 2)) -> None:
     has = torch.ones(1, N, dtype=torch.bool)
-    positional_db(block(99)[0][None].float(), has)  # warm-up
-    for b in range(blocks):
-        T, xy, yaw = block(b)
-        for _ in range(5):  # ours is fast: repeat, keep every timing
-            start = time.perf_counter()
-            ours32 = positional_db(T[None].float(), has, {"max_dz": None})[0].double().numpy()
-            t["ours float32"].append(time.perf_counter() - start)
-            start = time.perf_counter()
-            ours64 = fov_overlap(T[:, None], T[None], R, math.pi / 2, None).numpy()
-            t["ours float64"].append(time.perf_counter() - start)
-        start = time.perf_counter()
-        coarse = shapely_block(xy, yaw, 16)
-        t["shapely 16"].append(time.perf_counter() - start)
-        start = time.perf_counter()
-        fine = shapely_block(xy, yaw, 2048)
-        t["shapely fine"].append(time.perf_counter() - start)
-        for name, value in (("ours float32", ours32), ("ours float64", ours64), ("shapely 16", coarse)):
-            err[name] = max(err[name], float(np.abs(value - fine).max()))
-        share = float((fine[np.triu_indices(N, 1)] > 0).mean())
-        print(f"block {b}: {100 * share:.0f}% of the pairs overlap")
-    base = np.median(t["ours float32"])
-    print(f"{blocks} blocks of {N} x {N} cameras, CPU, {torch.get_num_threads()} threads "
-          "(ours float32: the positional-db affinity, upper triangle; ours float64: all pairs)")
-    for name, ts in t.items():
-        e = f"max |error| vs shapely fine {err[name]:.2e}" if name in err else "(accuracy reference)"
-        print(f"  {name:<13} {1000 * np.median(ts):9.1f} ms/block  {np.median(ts) / base:8.1f}x ours32   {e}")
+    cases = [block(b) for b in range(blocks)]
+    fine = [shapely_block(xy, yaw, 2048) for _, xy, yaw in cases]  # the accuracy reference
+    for b, ref in enumerate(fine):
+        print(f"block {b}: {100 * float((ref[np.triu_indices(N, 1)] > 0).mean()):.0f}% of the pairs overlap")
+    ours = {
+        "ours (positional-db)": lambda T: positional_db(T[None], has, {"max_dz": None})[0].double().numpy(),
+        "ours float64, N x N": lambda T: fov_overlap(T[:, None], T[None], R, math.pi / 2, None).numpy(),
+    }
+    err = {name: max(float(np.abs(f(T) - ref).max()) for (T, _, _), ref in zip(cases, fine))
+           for name, f in ours.items()}
+    err["shapely 16"] = max(float(np.abs(shapely_block(xy, yaw, 16) - ref).max())
+                            for (_, xy, yaw), ref in zip(cases, fine))
+    print(f"{blocks} blocks of {N} x {N} cameras, CPU ({os.cpu_count()} cores); max |error| vs shapely "
+          f"with 2048 arc points: " + ", ".join(f"{k} {v:.1e}" for k, v in err.items()))
+    print("ms per block (median; ours repeated 5x per block); shapely 16 = the reference's recipe, "
+          "pair by pair over the same pairs")
+    for load in loads:
+        with busy(load):
+            for n in threads:
+                torch.set_num_threads(n)
+                positional_db(block(99)[0][None], has)  # warm-up
+                t = {name: [] for name in [*ours, "shapely 16"]}
+                for T, xy, yaw in cases:
+                    for _ in range(5):
+                        for name, f in ours.items():
+                            start = time.perf_counter()
+                            f(T)
+                            t[name].append(time.perf_counter() - start)
+                    start = time.perf_counter()
+                    shapely_block(xy, yaw, 16)
+                    t["shapely 16"].append(time.perf_counter() - start)
+                ref = np.median(t["shapely 16"])
+                row = ", ".join(f"{name} {1000 * np.median(ts):6.2f} ({ref / np.median(ts):5.1f}x faster)"
+                                for name, ts in t.items() if name in ours)
+                print(f"  {n} threads, {load_label(load):<24} shapely 16 {1000 * ref:6.1f}; {row}")
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--blocks", type=int, default=2)
-    main(parser.parse_args().blocks)
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch threads")
+    parser.add_argument("--loads", type=int, nargs="+", default=[0, 2],
+                        help="threads of a busy second process (0: idle)")
+    args = parser.parse_args()
+    main(args.blocks, tuple(args.threads), tuple(args.loads))

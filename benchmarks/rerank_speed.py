@@ -6,19 +6,22 @@ from a checkpoint): side affinities from the side information plus the network. 
 synthetic: a 3-floor 60 m x 40 m building, each query's candidates spread around a few spots
 (random headings, 300 radio sources, ~30 observed per image). `--worst_case` puts every
 candidate within 2 r on one floor (every FoV pair evaluated exactly). Timings of the three
-variants are interleaved in one run and the ratios printed; the reference pays 15x (TITAN V).
+variants are interleaved in one run and the ratios printed, at each torch thread count, idle and
+with a busy second process (`--loads`: its threads); the reference pays 15x (TITAN V).
 
-    python benchmarks/rerank_speed.py [--batches 6] [--worst_case]
+    python benchmarks/rerank_speed.py [--batches 6] [--worst_case] [--threads 1 2] [--loads 0 2]
 """
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import tempfile
 import time
 from pathlib import Path
 
 import torch
+from cpu_load import busy, load_label
 
 from gcsa_hloc.affinity import positional_db, radio_affinity
 from gcsa_hloc.model import GCSA, save_checkpoint
@@ -59,7 +62,22 @@ def synthetic_side(num_images: int, worst_case: bool, gen: torch.Generator) -> S
     )
 
 
-def main(batches: int = 6, worst_case: bool = False) -> dict[str, float]:
+def time_steps(steps: dict, batches: int) -> dict[str, list[float]]:
+    """Seconds per call of each step, interleaved so that load changes hit every step alike."""
+    times = {label: [] for label in steps}
+    with torch.no_grad():
+        for step in steps.values():  # warm-up
+            step()
+        for _ in range(batches):
+            for label, step in steps.items():
+                start = time.perf_counter()
+                step()
+                times[label].append(time.perf_counter() - start)
+    return times
+
+
+def main(batches: int = 6, worst_case: bool = False, threads: tuple[int, ...] = (1, 2),
+         loads: tuple[int, ...] = (0, 2)) -> dict[tuple[int, int], dict[str, float]]:
     gen = torch.Generator().manual_seed(0)
     n_img = B * (K + 1)
     side = synthetic_side(n_img, worst_case, gen)
@@ -80,36 +98,36 @@ def main(batches: int = 6, worst_case: bool = False) -> dict[str, float]:
         "positional-db alone": lambda: positional_db(pose, has),
         "radio alone": lambda: radio_affinity(side.radio[index], side.has_radio[index]),
     }
-    times = {label: [] for label in steps}
-    with torch.no_grad():
-        for step in steps.values():  # warm-up
-            step()
-        for _ in range(batches):  # interleaved, so load changes hit every variant alike
-            for label, step in steps.items():
-                start = time.perf_counter()
-                step()
-                times[label].append(time.perf_counter() - start)
     d = torch.cdist(pose[..., :2, 3], pose[..., :2, 3])
     dz = (pose[..., 2, 3, None] - pose[..., None, 2, 3]).abs()
     frac = float(((d <= 20) & (dz <= 3)).float().mean())
-    median = {k: statistics.median(v) for k, v in times.items()}
-    best = {k: min(v) for k, v in times.items()}
-    print(f"CPU, torch {torch.__version__}, {torch.get_num_threads()} threads; batch {B}, K=L={K}, "
+    print(f"CPU ({os.cpu_count()} cores), torch {torch.__version__}; batch {B}, K=L={K}, "
           f"D={D}->{D0}, Dbar={DBAR}, {HEADS} heads, {batches} batches; "
           f"{'worst-case' if worst_case else 'clustered'} poses: {100 * frac:.0f}% of the FoV pairs "
-          "within 2r and 3 m height")
-    for label in steps:
-        ratio = "" if label not in VARIANTS else (
-            f"  ratio to visual: median {median[label] / median['visual']:4.2f}x, "
-            f"best {best[label] / best['visual']:4.2f}x")
-        print(f"  {label:<20} median {1000 * median[label] / B:7.2f} ms/query, "
-              f"best {1000 * best[label] / B:7.2f}{ratio}")
-    return median
+          "within 2r and 3 m height. Per query: median (best) ms; ratio = median / visual's.")
+    medians = {}
+    for load in loads:
+        with busy(load):
+            for n in threads:
+                torch.set_num_threads(n)
+                times = time_steps(steps, batches)
+                median = {k: statistics.median(v) for k, v in times.items()}
+                medians[load, n] = median
+                print(f"{n} torch threads, {load_label(load)}:")
+                for label, ts in times.items():
+                    ratio = (f"  {median[label] / median['visual']:4.2f}x visual"
+                             if label in VARIANTS else "")
+                    print(f"  {label:<20} {1000 * median[label] / B:7.2f} "
+                          f"({1000 * min(ts) / B:7.2f}){ratio}")
+    return medians
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--batches", type=int, default=6)
     parser.add_argument("--worst_case", action="store_true")
+    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch threads")
+    parser.add_argument("--loads", type=int, nargs="+", default=[0, 2],
+                        help="threads of a busy second process (0: idle)")
     args = parser.parse_args()
-    main(args.batches, args.worst_case)
+    main(args.batches, args.worst_case, tuple(args.threads), tuple(args.loads))

@@ -5,7 +5,8 @@ Names as in the GCSA checkpoints: "positional-db" (FoV sector overlap of databas
 query). The visual affinity is computed inside the model. An image lacking the information
 (no pose, no radio measurement, no heading) gets an all-zero row and column: a constant that
 cannot help, and no crash. A scene without any radio (an empty radio vocabulary) thus gets
-all-zero radio affinities.
+all-zero radio affinities. Each affinity is many small element-wise ops, run on the calling
+thread (`gcsa_hloc.threads`).
 
 The reference implementation differs in three ways (spec: gcsa-method.md), kept as switches for
 its checkpoints (`official_conf`): the positional early-out at r and mirrored headings, and an
@@ -24,6 +25,7 @@ from torch import Tensor
 from .errors import UnknownNameError, UserError, is_number
 from .geometry import camera_heading, fov_overlap_views
 from .side_info import DELTA_MAX
+from .threads import single_threaded
 
 AFFINITIES = ("positional-db", "radio", "radio-db", "heading")
 WITH_QUERY = ("radio", "heading")
@@ -83,18 +85,20 @@ def check_conf(conf: dict) -> None:
             raise UserError(f"Affinity option {key!r} must be true or false, not {conf[key]!r}.")
 
 
+@single_threaded()
 def positional_db(cam_to_world: Tensor, has_pose: Tensor, conf: dict | None = None) -> Tensor:
     """FoV overlap (B, N, N) of cameras (B, N, 4, 4); exact, symmetric, 1 on the diagonal.
 
     Only pairs i < j that are both posed, at most 2 r apart and within max_dz in height are
-    evaluated (in float32: ~1e-5 from float64), then mirrored: the rest are 0 anyway.
+    evaluated (in float64, relative to the batch centre: ~1e-7 from exact), then mirrored: the
+    rest are 0 anyway.
     """
     conf = {**DEFAULT_CONF, **(conf or {})}
     B, N = has_pose.shape
     T = cam_to_world.to(torch.float64)
     pos = torch.nan_to_num(T[..., :3, 3])
-    pos = (pos - pos.mean(1, keepdim=True)).to(torch.float32)  # float32 near the batch centre
-    heading = torch.nan_to_num(camera_heading(T)).to(torch.float32)
+    pos = pos - pos.mean(1, keepdim=True)
+    heading = torch.nan_to_num(camera_heading(T))
     delta = pos[:, :, None] - pos[:, None]  # (B, N, N, 3)
     keep = torch.ones(N, N, dtype=torch.bool, device=T.device).triu(1)
     keep = keep & has_pose[:, :, None] & has_pose[:, None]
@@ -110,13 +114,14 @@ def positional_db(cam_to_world: Tensor, has_pose: Tensor, conf: dict | None = No
         values = fov_overlap_views(
             pos[i], heading[i], pos[j], heading[j], conf["radius"],
             math.radians(conf["angle_deg"]), conf["max_dz"], conf["early_out_defect"],
-            conf["mirror_defect"], torch.float32,
-        )
+            conf["mirror_defect"], torch.float64,
+        ).to(torch.float32)
         out[flat] = values
         out[flat + (j - i) * (N - 1)] = values  # (b, j, i): offset (j - i) * N - (j - i)
     return out.reshape(B, N, N) + torch.diag_embed(has_pose.to(torch.float32))
 
 
+@single_threaded()
 def radio_affinity(
     radio: Tensor, has_radio: Tensor, beta: float = 2.5e-4, empty_radio_defect: bool = False
 ) -> Tensor:
@@ -138,6 +143,7 @@ def radio_affinity(
     return torch.where(valid, s, 0.0).to(torch.float32)
 
 
+@single_threaded()
 def heading_affinity(heading: Tensor, has_heading: Tensor) -> Tensor:
     """s = 1 - 2 min(|a - b|, 2 pi - |a - b|) / pi (B, n, n); 0 rows/columns where unknown."""
     h = heading.to(torch.float64)
@@ -167,6 +173,7 @@ def drop_query_radio(radio: Tensor, p: float, generator: torch.Generator | None 
     return out
 
 
+@single_threaded()
 def batch_affinities(
     names: Sequence[str],
     side,

@@ -1,5 +1,6 @@
-"""Where the compute comes from: the torch device, hloc's step modules and the LightGlue
-package, and the check of a conf against ours and hloc's (without building a model).
+"""Where the compute comes from: the torch device of a step (`resolve_device`, the one place
+that reads `--device`), hloc's step modules and the LightGlue package, and the check of a conf
+against ours and hloc's (without building a model).
 
 hloc and LightGlue are optional at import time: they are looked up when a step needs them, so
 that the package loads (and says what to install) without them.
@@ -7,17 +8,40 @@ that the package loads (and says what to install) without them.
 from __future__ import annotations
 
 import importlib
+import os
 import types
 from typing import Callable, Mapping
 
 import torch
 
-from .errors import UnknownNameError
+from .errors import UnknownNameError, UserError
+
+DEVICE_TYPES = ("cpu", "cuda")  # what a step can run on
 
 
-def device() -> str:
-    """The torch device used for inference."""
-    return "cuda" if torch.cuda.is_available() else "cpu"
+def resolve_device(name: str | torch.device | None = None, flag: str = "--device"
+                   ) -> torch.device:
+    """The torch device of a step: `name` (cpu, cuda, cuda:N), or CUDA when available else
+    the CPU. Under torchrun (WORLD_SIZE > 1) an unindexed CUDA device is cuda:LOCAL_RANK, so
+    that every rank has its own GPU. An unknown or unavailable device is a user error naming
+    `flag`, before any model is built."""
+    if name is None:
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        dev = torch.device(name)
+    except (RuntimeError, TypeError):
+        dev = None
+    if dev is None or dev.type not in DEVICE_TYPES:
+        raise UnknownNameError(f"{flag} {name}: unknown device; choose cpu, cuda or cuda:N.")
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise UserError(f"{flag} {name}: this machine has no CUDA device (give {flag} cpu).")
+        if dev.index is None and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+            dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise UserError(f"{flag} {name}: this machine has {torch.cuda.device_count()} CUDA "
+                            f"device(s) (cuda:0 to cuda:{torch.cuda.device_count() - 1}).")
+    return dev
 
 
 def hloc_module(name: str) -> types.ModuleType | None:

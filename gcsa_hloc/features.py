@@ -10,6 +10,8 @@ Images are never up-sampled: `resize_max=None` keeps the original size, and a `r
 only shrinks larger images (cv2 area interpolation, as hloc). Measured on 2 CPU cores, batching
 same-size images through ALIKED is slower than one image at a time (0.35 vs 0.32 s/image for
 aliked-n16 at 320 px) and needs a fixed keypoint count, so images are processed one by one.
+The extractor runs on `device` (`--device`; default CUDA when available); under torchrun each
+rank extracts its share of the images and rank 0 merges them (`gcsa_hloc.distributed`).
 """
 from __future__ import annotations
 
@@ -23,10 +25,11 @@ import torch
 from tqdm import tqdm
 
 from . import logger
-from .backends import check_known_conf, device, hloc_module, lightglue_module
+from .backends import check_known_conf, hloc_module, lightglue_module, resolve_device
+from .distributed import h5_share, init_distributed, on_first_rank, rank_note
 from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, command,
                      existing_dir, existing_file, output_dir, positive)
-from .io import H5Appender, check_h5_output, output_path, read_image_list
+from .io import check_h5_output, output_path, read_image_list
 
 confs = {
     "aliked-n16": {
@@ -77,8 +80,8 @@ def check_conf(conf: str | dict, flag: str | None = None) -> None:
     check_known_conf(conf, confs, "extract_features", "local feature", flag, is_ours)
 
 
-def build_extractor(model_conf: dict) -> torch.nn.Module:
-    """An ALIKED or DISK extractor (eval mode) from the `model` part of a conf."""
+def build_extractor(model_conf: dict, device: torch.device) -> torch.nn.Module:
+    """An ALIKED or DISK extractor (eval mode, on `device`) from the `model` part of a conf."""
     lg = lightglue_module()
     classes = {"aliked": lg.ALIKED, "disk": lg.DISK}
     name = model_conf["name"]
@@ -87,7 +90,7 @@ def build_extractor(model_conf: dict) -> torch.nn.Module:
             f"Unknown local feature model {name!r}; expected one of {sorted(classes)}."
         )
     kwargs = {k: v for k, v in model_conf.items() if k != "name"}
-    return classes[name](**kwargs).eval().to(device())
+    return classes[name](**kwargs).eval().to(device)
 
 
 def read_image(path: Path, name: str | None = None) -> np.ndarray:
@@ -117,10 +120,12 @@ def resize_image(image: np.ndarray, resize_max: int | None) -> tuple[np.ndarray,
 
 @torch.no_grad()
 def extract_image(model: torch.nn.Module, image: np.ndarray, conf: dict) -> dict[str, np.ndarray]:
-    """Features of one RGB image in hloc's layout (keypoints at original resolution)."""
+    """Features of one RGB image in hloc's layout (keypoints at original resolution),
+    computed on the model's device."""
     h, w = image.shape[:2]
     resized, scale = resize_image(image, conf.get("preprocessing", {}).get("resize_max"))
-    tensor = torch.from_numpy(resized).permute(2, 0, 1)[None].float().div(255).to(device())
+    tensor = torch.from_numpy(resized).permute(2, 0, 1)[None].float().div(255)
+    tensor = tensor.to(next(model.parameters()).device)
     pred = model({"image": tensor})
     kp = pred["keypoints"][0].cpu().numpy().astype(np.float64)
     kp = (kp + 0.5) * scale - 0.5
@@ -187,20 +192,24 @@ def main(
     image_list: Path | Sequence[str] | None = None,
     feature_path: Path | None = None,
     overwrite: bool = False,
+    device: str | torch.device | None = None,
 ) -> Path:
     """Extract local features of the images into an hloc features file; returns its path.
 
     Same signature and semantics as hloc's extract_features.main: appends to an existing file,
     skips images already in it unless `overwrite`. `as_half` stores descriptors and scores in
     float16; keypoints always stay float32 (float16 would quantise them to 0.25 px at 320 px).
-    Conf, paths and images are checked before the model is built (`check_conf`,
-    `check_images`).
+    Conf, device, paths and images are checked before the model is built (`check_conf`,
+    `resolve_device`, `check_images`). Under torchrun each rank extracts a share of the
+    images missing from the file (`distributed.h5_share`); hloc's confs run on rank 0 only.
     """
     check_conf(conf)
+    d = init_distributed(device)
     if isinstance(conf, str) and conf in confs:
         conf = confs[conf]
     if not is_ours(conf):
-        return _run_hloc(conf, image_dir, export_dir, as_half, image_list, feature_path, overwrite)
+        return on_first_rank(d, lambda: _run_hloc(conf, image_dir, export_dir, as_half,
+                                                  image_list, feature_path, overwrite))
     image_dir = Path(image_dir)
     existing_dir("image_dir", image_dir)
     feature_path = output_path(feature_path, export_dir, conf, "feature_path")
@@ -210,16 +219,16 @@ def main(
     if not names:
         raise UserError(f"The image list {image_list} names no image.")
     half = np.float16 if as_half else np.float32
-    with H5Appender(feature_path, REQUIRED, batch_size=64, overwrite=overwrite) as output:
-        todo = [n for n in names if n not in output.done]
-        if not todo:
+    with h5_share(d, feature_path, REQUIRED, lambda done: [n for n in names if n not in done],
+                  batch_size=64, overwrite=overwrite) as (output, share):
+        if not share.pending:
             logger.info("All %d images already in %s.", len(names), feature_path)
             return feature_path
-        check_images(image_dir, todo)
-        logger.info("Extracting %s features of %d images into %s.", conf["model"]["name"],
-                    len(todo), feature_path)
-        model = build_extractor(conf["model"])
-        for name in tqdm(todo, desc="features", smoothing=0.1):
+        check_images(image_dir, share.pending)
+        logger.info("Extracting %s features of %d images into %s%s.", conf["model"]["name"],
+                    len(share.items), feature_path, rank_note(d, share))
+        model = build_extractor(conf["model"], d.device) if share.items else None
+        for name in tqdm(share.items, desc="features", smoothing=0.1):
             feats = extract_image(model, read_image(image_dir / name, name), conf)
             output.add(name, {
                 "keypoints": feats["keypoints"],
@@ -245,10 +254,12 @@ def cli(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("--max_keypoints", type=int, help="override the conf's max keypoints")
     parser.add_argument("--resize_max", type=int, help="shrink longer image side to this")
     parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--device", help="cpu, cuda or cuda:N (default: cuda if available)")
     args = parser.parse_args(argv)
     if args.export_dir is None and args.feature_path is None:
         parser.error("give --export_dir or --feature_path")
     check_conf(args.conf, "--conf")
+    resolve_device(args.device)
     positive("--max_keypoints", args.max_keypoints)
     positive("--resize_max", args.resize_max)
     existing_dir("--image_dir", args.image_dir)
@@ -266,7 +277,7 @@ def cli(argv: Sequence[str] | None = None) -> Path:
     elif args.max_keypoints is not None or args.resize_max is not None:
         parser.error("--max_keypoints / --resize_max only apply to our own confs")
     return main(conf, args.image_dir, args.export_dir, args.as_half, args.image_list,
-                args.feature_path, args.overwrite)
+                args.feature_path, args.overwrite, args.device)
 
 
 if __name__ == "__main__":

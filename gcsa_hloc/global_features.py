@@ -10,6 +10,9 @@ descriptors that is 8192-D, the size of hloc's NetVLAD/MegaLoc files (4096 / 844
 The output is hloc's global-feats file (`global_descriptor` (D,), L2-normalised), so any hloc
 global descriptor file (NetVLAD, MegaLoc, ...) can replace it downstream. Where hloc is
 importable, its global confs (`netvlad`, `megaloc`, ...) are delegated to hloc.
+
+k-means and the aggregation run on `device` (`--device`; default CUDA when available); the
+k-means++ draws come from a CPU generator on every device, so the seed picks the same starts.
 """
 from __future__ import annotations
 
@@ -24,7 +27,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from . import logger
-from .backends import check_known_conf, hloc_module
+from .backends import check_known_conf, hloc_module, resolve_device
 from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, command,
                      existing_dir, existing_file, output_dir, output_file, positive)
 from .io import (H5Appender, atomic_path, check_h5_output, list_h5_names, opened_h5, output_path,
@@ -62,18 +65,19 @@ def vocabulary_path(global_path: Path) -> Path:
 def kmeans(x: torch.Tensor, k: int, iterations: int, seed: int) -> torch.Tensor:
     """Centres (k, D) of `x` (N, D): k-means++ seeding then Lloyd iterations, deterministic.
 
-    An empty cluster is re-seeded with the point farthest from its centre.
+    An empty cluster is re-seeded with the point farthest from its centre. Runs on the device
+    of `x`; the random draws are made on the CPU (the same on every device).
     """
     if len(x) < k:
         raise UserError(f"k-means needs at least {k} descriptors, got {len(x)}: fit on more "
                         "images or use fewer clusters (num_clusters).")
     gen = torch.Generator().manual_seed(seed)
     centres = x.new_empty((k, x.shape[1]))
-    centres[0] = x[torch.randint(len(x), (1,), generator=gen)]
+    centres[0] = x[torch.randint(len(x), (1,), generator=gen).to(x.device)]
     d2 = ((x - centres[0]) ** 2).sum(1)
     for i in range(1, k):
-        idx = torch.multinomial(d2.clamp(min=0) + 1e-12, 1, generator=gen)
-        centres[i] = x[idx]
+        idx = torch.multinomial(d2.clamp(min=0).cpu() + 1e-12, 1, generator=gen)
+        centres[i] = x[idx.to(x.device)]
         d2 = torch.minimum(d2, ((x - centres[i]) ** 2).sum(1))
     for _ in range(iterations):
         assign, dist = assign_clusters(x, centres)
@@ -106,9 +110,10 @@ def assign_clusters(x: torch.Tensor, centres: torch.Tensor, chunk: int = 65536
 
 def vlad(descriptors: Sequence[torch.Tensor], centres: torch.Tensor, power: float = 0.5
          ) -> torch.Tensor:
-    """VLAD vectors (B, K*D), L2-normalised, of B images' local descriptors (N_i, D) each."""
+    """VLAD vectors (B, K*D), L2-normalised, of B images' local descriptors (N_i, D) each,
+    computed on the device of `centres`."""
     k, d = centres.shape
-    owner = torch.cat([torch.full((len(x),), i, dtype=torch.long)
+    owner = torch.cat([torch.full((len(x),), i, dtype=torch.long, device=centres.device)
                        for i, x in enumerate(descriptors)])
     x = torch.cat(list(descriptors)).to(centres)
     assign, _ = assign_clusters(x, centres)
@@ -125,8 +130,10 @@ def _descriptors(features: Path, fd: h5py.File, name: str) -> torch.Tensor:
     return torch.from_numpy(read_features(features, name, fd)["descriptors"].T.astype(np.float32))
 
 
-def fit_vocabulary(features: Path, names: Sequence[str], conf: dict) -> np.ndarray:
-    """k-means centres (K, D) float32 on a deterministic sample of the images' descriptors."""
+def fit_vocabulary(features: Path, names: Sequence[str], conf: dict, device: torch.device
+                   ) -> np.ndarray:
+    """k-means centres (K, D) float32 on a deterministic sample of the images' descriptors,
+    fitted on `device`."""
     per_image = max(1, int(np.ceil(conf["max_fit_descriptors"] / max(len(names), 1))))
     rng = np.random.default_rng(conf["seed"])
     sample = []
@@ -136,10 +143,10 @@ def fit_vocabulary(features: Path, names: Sequence[str], conf: dict) -> np.ndarr
             if len(desc) > per_image:
                 desc = desc[np.sort(rng.choice(len(desc), per_image, replace=False))]
             sample.append(desc)
-    x = torch.cat(sample)
+    x = torch.cat(sample).to(device)
     logger.info("Fitting a %d-word vocabulary on %d descriptors of %d images.",
                 conf["num_clusters"], len(x), len(names))
-    return kmeans(x, conf["num_clusters"], conf["iterations"], conf["seed"]).numpy()
+    return kmeans(x, conf["num_clusters"], conf["iterations"], conf["seed"]).cpu().numpy()
 
 
 def read_vocabulary(path: Path) -> np.ndarray:
@@ -150,9 +157,10 @@ def read_vocabulary(path: Path) -> np.ndarray:
     return centres
 
 
-def load_or_fit_vocabulary(path: Path, features: Path, fit_names: Sequence[str], conf: dict
-                           ) -> np.ndarray:
-    """The vocabulary saved at `path`, fitting and saving it first if it does not exist."""
+def load_or_fit_vocabulary(path: Path, features: Path, fit_names: Sequence[str], conf: dict,
+                           device: torch.device) -> np.ndarray:
+    """The vocabulary saved at `path`, fitting (on `device`) and saving it first if it does
+    not exist."""
     if path.exists():
         centres = read_vocabulary(path)
         logger.info("Reusing the vocabulary %s (%d words).", path, len(centres))
@@ -162,7 +170,7 @@ def load_or_fit_vocabulary(path: Path, features: Path, fit_names: Sequence[str],
             f"No images to fit the VLAD vocabulary on (and no vocabulary at {path}); give "
             "fit_list or a fit_prefix matching the map images."
         )
-    centres = fit_vocabulary(features, fit_names, conf)
+    centres = fit_vocabulary(features, fit_names, conf, device)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fd:
             np.savez(fd, centres=centres, seed=conf["seed"], fit_names=np.asarray(fit_names))
@@ -181,6 +189,7 @@ def main(
     overwrite: bool = False,
     as_half: bool = False,
     image_dir: Path | None = None,
+    device: str | torch.device | None = None,
 ) -> Path:
     """Write VLAD global descriptors of the images in `features` to an hloc global-feats file.
 
@@ -189,10 +198,11 @@ def main(
     (default: names starting with `map/`) if `vocabulary` (default `<global stem>-vocab.npz`)
     does not exist yet. Images already in
     the output are skipped unless `overwrite`. An hloc conf name (e.g. `netvlad`) runs hloc's
-    extractor on `image_dir` instead. Conf, paths and image names are checked before any
-    descriptor is computed.
+    extractor on `image_dir` instead. Conf, device, paths and image names are checked before
+    any descriptor is computed; k-means and VLAD run on `device`.
     """
     check_conf(conf)
+    dev = resolve_device(device)
     if isinstance(conf, str) and conf in confs:
         conf = confs[conf]
     if isinstance(conf, str) or "num_clusters" not in conf:
@@ -232,7 +242,8 @@ def main(
         if not todo:
             logger.info("All %d images already in %s.", len(names), global_path)
             return global_path
-        centres = torch.from_numpy(load_or_fit_vocabulary(vocab_file, features, fit_names, conf))
+        centres = torch.from_numpy(load_or_fit_vocabulary(vocab_file, features, fit_names, conf,
+                                                          dev)).to(dev)
         with opened_h5(features) as fd:
             for s in tqdm(range(0, len(todo), conf["batch_size"]), desc="vlad", smoothing=0.1):
                 batch = todo[s:s + conf["batch_size"]]
@@ -244,7 +255,8 @@ def main(
                         f"vocabulary {vocab_file} has {centres.shape[1]}."
                     )
                 desc = [torch.from_numpy(f["descriptors"].T.astype(np.float32)) for f in feats]
-                for name, vec, f in zip(batch, vlad(desc, centres, conf["power"]).numpy(), feats):
+                vecs = vlad(desc, centres, conf["power"]).cpu().numpy()
+                for name, vec, f in zip(batch, vecs, feats):
                     output.add(name, {"global_descriptor": vec.astype(dtype),
                                       "image_size": np.asarray(f["image_size"], np.int64)})
     logger.info("Wrote %d VLAD descriptors (%d-D) to %s.", len(todo), len(vec), global_path)
@@ -269,10 +281,12 @@ def cli(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("--image_dir", type=Path, help="images, for hloc's global confs")
     parser.add_argument("--as_half", action="store_true")
     parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--device", help="cpu, cuda or cuda:N (default: cuda if available)")
     args = parser.parse_args(argv)
     if args.export_dir is None and args.global_path is None:
         parser.error("give --export_dir or --global_path")
     check_conf(args.conf, "--conf")
+    resolve_device(args.device)
     ours = args.conf in confs
     if ours and args.features is None:
         parser.error(f"--conf {args.conf} needs --features")
@@ -297,7 +311,7 @@ def cli(argv: Sequence[str] | None = None) -> Path:
         conf = {**confs[conf], "num_clusters": args.num_clusters}
     return main(conf, args.features, args.export_dir, args.image_list, args.global_path,
                 args.fit_list, args.fit_prefix, args.vocabulary, args.overwrite, args.as_half,
-                args.image_dir)
+                args.image_dir, args.device)
 
 
 if __name__ == "__main__":

@@ -24,6 +24,12 @@ which would need every query matched against every database image). Beside it:
 `<stem>-pairs.txt` (the labelled pairs), `<stem>-scores.txt` (`query db score num_matches` per
 pair) and the matches file. CPU knobs: `num_candidates` (N) and `max_queries` (a deterministic
 random subset of the queries); the `mnn` matcher labels ~100x faster than LightGlue.
+
+The matcher runs on `device` (`--device`; default CUDA when available). Under torchrun the
+matching of the candidate pairs is sharded over the ranks (`matching.main`, whose parts rank 0
+merges into the matches file); then rank 0 alone scores and writes the labels: the Sampson
+scoring reads every match once and is vectorised numpy over all pairs at once, far cheaper
+than the matching, so sharding it would only add a merge of its own.
 """
 from __future__ import annotations
 
@@ -37,13 +43,15 @@ import pycolmap
 import torch
 
 from . import logger
+from .backends import resolve_device
 from .capture import Capture, ImageRecord, check_sessions
+from .distributed import barrier, init_distributed
 from .errors import (UnknownNameError, UserError, command, existing_dir, existing_file,
                      output_file, positive)
 from .geometry import fov_overlap, invert_pose, sampson_errors_of_matches
 from .io import (atomic_path, atomic_paths, check_h5_output, list_h5_names,
                  read_global_descriptors, read_keypoints, read_matches_flat, read_model,
-                 write_pairs)
+                 temporary_path, write_pairs)
 from .matching import check_conf as check_matcher
 from .matching import confs as matcher_confs
 from .matching import main as match
@@ -177,11 +185,15 @@ def label_pairs(
     similarity: np.ndarray, cameras: Mapping[str, pycolmap.Camera],
     cam_to_world: Mapping[str, np.ndarray], features: Path, output: Path,
     matcher: str | dict, matches: Path | None, tau2: float = TAU2, min_score: float = MIN_SCORE,
+    device: str | torch.device | None = None,
 ) -> Path:
-    """Match and Sampson-score the candidates `topk` (Q, N) of the queries; writes the `.npz`
-    (layout in the module docstring) and its `-pairs.txt` / `-scores.txt` companions, all
-    three or none (the matches file is appended to in place, item by item)."""
+    """Match (on `device`) and Sampson-score the candidates `topk` (Q, N) of the queries;
+    writes the `.npz` (layout in the module docstring) and its `-pairs.txt` / `-scores.txt`
+    companions, all three or none (the matches file is appended to in place, item by item).
+    Under torchrun every rank matches its share and rank 0 scores and writes; all return once
+    the labels exist."""
     output = Path(output)
+    d = init_distributed(device)
     pairs = [(q, db_names[j]) for q, row in zip(query_names, topk) for j in row]
     stem = output.with_suffix("")
     matches = default_matches(output, matcher) if matches is None else Path(matches)
@@ -190,10 +202,19 @@ def label_pairs(
     if absent:
         raise UnknownNameError(f"{len(absent)} image(s) to label are not in the features file "
                                f"{features}, e.g. {absent[:3]}")
+    if d.rank > 0:  # its share of the matching; rank 0 scores and writes the labels
+        pairs_tmp = temporary_path(Path(f"{stem}-pairs.txt"))
+        try:
+            write_pairs(pairs_tmp, pairs)
+            match(matcher, pairs_tmp, features, matches=matches, device=d.device)
+        finally:
+            pairs_tmp.unlink(missing_ok=True)
+        barrier(d)
+        return output
     with atomic_paths(output, f"{stem}-pairs.txt", f"{stem}-scores.txt") as (
             npz_tmp, pairs_tmp, scores_tmp):
         write_pairs(pairs_tmp, pairs)
-        match(matcher, pairs_tmp, features, matches=matches)
+        match(matcher, pairs_tmp, features, matches=matches, device=d.device)
         scores, num_matches = score_pairs(pairs, features, matches, cameras, cam_to_world, tau2)
         scores = scores.reshape(topk.shape).astype(np.float32)
         labels = scores >= min_score
@@ -208,6 +229,7 @@ def label_pairs(
     logger.info("%d of %d pairs relevant; %d of %d queries have a relevant candidate. -> %s",
                 int(labels.sum()), labels.size, int(labels.any(1).sum()), len(query_names),
                 output)
+    barrier(d)
     return output
 
 
@@ -266,10 +288,12 @@ def main(
     query_sessions: Sequence[str] = VAL_SESSIONS,
     tau2: float = TAU2,
     min_score: float = MIN_SCORE,
+    device: str | torch.device | None = None,
 ) -> Path:
-    """Label the top `num_candidates` retrieved map images of every query; writes `output`.
-    Arguments, sessions and files are checked before any matching."""
+    """Label the top `num_candidates` retrieved map images of every query, matching on
+    `device`; writes `output`. Arguments, sessions and files are checked before any matching."""
     output = Path(output)
+    resolve_device(device)
     global_descriptors = check_inputs(global_descriptors, features, output, num_candidates,
                                       max_queries, matcher, matches)
     capture = Capture(scene)
@@ -287,7 +311,7 @@ def main(
     return label_pairs(
         [q.name for q in queries], [r.name for r in db], topk, similarity,
         {n: r.camera for n, r in records.items()}, {n: r.cam_to_world for n, r in records.items()},
-        features, output, matcher, matches, tau2, min_score)
+        features, output, matcher, matches, tau2, min_score, device)
 
 
 # --------------------------------------------------------------------------- reference model
@@ -341,9 +365,10 @@ def neighbour_mask(query_names: Sequence[str], db_names: Sequence[str], max_fram
                            & ((q_rank[qi, None] - d_rank[None, mi]).abs() <= max_frames))
 
 
-def default_matcher() -> str:
-    """LightGlue on CUDA, the ~100x faster mutual-NN matcher on CPU (logged)."""
-    name = "aliked+lightglue" if torch.cuda.is_available() else "mnn"
+def default_matcher(device: str | torch.device | None = None) -> str:
+    """LightGlue on CUDA, the ~100x faster mutual-NN matcher on CPU (logged); `device` as
+    `backends.resolve_device` takes it."""
+    name = "aliked+lightglue" if resolve_device(device).type == "cuda" else "mnn"
     logger.info("Label matcher: %s (%s).", name, "CUDA" if name != "mnn" else "no CUDA")
     return name
 
@@ -377,11 +402,13 @@ def main_from_model(
     exclude_frames: int = EXCLUDE_FRAMES,
     tau2: float = TAU2,
     min_score: float = MIN_SCORE,
+    device: str | torch.device | None = None,
 ) -> Path:
     """Database-database labels from an hloc reference model (no Capture): every posed image
     is a training query against the model's other images, minus its neighbouring frames
-    (`neighbour_mask`, `exclude_frames`); writes `output` in the layout of `main`."""
-    matcher = matcher or default_matcher()
+    (`neighbour_mask`, `exclude_frames`), matched on `device`; writes `output` in the layout
+    of `main`."""
+    matcher = matcher or default_matcher(device)
     global_descriptors = check_inputs(global_descriptors, features, output, num_candidates,
                                       max_queries, matcher, matches)
     positive("exclude_frames", exclude_frames, zero=True)
@@ -396,7 +423,7 @@ def main_from_model(
     topk, similarity = candidates_by_name(queries, names, global_descriptors, num_candidates,
                                           neighbour_mask(queries, names, exclude_frames))
     return label_pairs(queries, names, topk, similarity, cameras, poses, features, output,
-                       matcher, matches, tau2, min_score)
+                       matcher, matches, tau2, min_score, device)
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -422,6 +449,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                              "this many frames of the query")
     parser.add_argument("--map_session", default="map")
     parser.add_argument("--query_sessions", nargs="+", default=list(VAL_SESSIONS))
+    parser.add_argument("--device", help="cpu, cuda or cuda:N (default: cuda if available)")
     args = parser.parse_args(argv)
     if args.reference_sfm is not None and args.mode != "train":
         parser.error("--mode val needs --scene (query_val sessions with ground truth)")
@@ -436,6 +464,7 @@ def cli(argv: Sequence[str] | None = None) -> Path:
     positive("--num_candidates", args.num_candidates)
     positive("--max_queries", args.max_queries)
     positive("--exclude_frames", args.exclude_frames, zero=True)
+    resolve_device(args.device)
     existing_dir("--scene", args.scene)
     existing_dir("--reference_sfm", args.reference_sfm)
     for path in args.global_descriptors:
@@ -452,10 +481,12 @@ def cli(argv: Sequence[str] | None = None) -> Path:
     if args.reference_sfm is not None:
         return main_from_model(args.reference_sfm, args.global_descriptors, args.features,
                                args.output, args.num_candidates, args.max_queries,
-                               args.matcher, args.matches, args.seed, args.exclude_frames)
+                               args.matcher, args.matches, args.seed, args.exclude_frames,
+                               device=args.device)
     return main(args.scene, args.global_descriptors, args.features, args.output, args.mode,
                 args.num_candidates, args.max_queries, args.matcher or "aliked+lightglue",
-                args.matches, args.seed, args.map_session, args.query_sessions)
+                args.matches, args.seed, args.map_session, args.query_sessions,
+                device=args.device)
 
 
 def split_labels(labels: Path, fit: Path, select: Path, select_fraction: float, seed: int

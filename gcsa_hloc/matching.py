@@ -13,6 +13,10 @@ Matchers:
   and a minimum similarity, batched over pairs in torch; ~100x faster than LightGlue on CPU,
   meant for labelling many candidate pairs (ground_truth.py).
 Where hloc is importable, its matcher confs (e.g. `superglue`) are delegated to hloc.
+
+Both matchers run on `device` (`--device`; default CUDA when available). Under torchrun each
+rank matches its share of the pending pairs (whole mnn batches, so results equal one
+process's) and rank 0 merges the shares into the matches file (`gcsa_hloc.distributed`).
 """
 from __future__ import annotations
 
@@ -27,10 +31,11 @@ import torch
 from tqdm import tqdm
 
 from . import logger
-from .backends import check_known_conf, device, hloc_module, lightglue_module
+from .backends import check_known_conf, hloc_module, lightglue_module, resolve_device
+from .distributed import h5_share, init_distributed, on_first_rank, rank_note
 from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, command,
                      existing_file, output_dir)
-from .io import (H5Appender, check_h5_output, list_h5_names, names_to_pair, names_to_pair_old,
+from .io import (check_h5_output, list_h5_names, names_to_pair, names_to_pair_old,
                  opened_h5, read_features, read_pairs, unique_pairs)
 
 confs = {
@@ -132,11 +137,13 @@ def check_names(pairs: Sequence[tuple[str, str]], features: Path, features_ref: 
 
 
 class LightGlueMatcher:
-    """LightGlue on one pair at a time; returns matches0 (N0,) and scores0 (N0,) numpy."""
+    """LightGlue on one pair at a time on `device`; returns matches0 (N0,) and scores0 (N0,)
+    numpy."""
 
-    def __init__(self, conf: dict):
+    def __init__(self, conf: dict, device: torch.device):
         kwargs = {k: v for k, v in conf.items() if k != "name"}
-        self.model = lightglue_module().LightGlue(**kwargs).eval().to(device())
+        self.device = device
+        self.model = lightglue_module().LightGlue(**kwargs).eval().to(device)
         self.input_dim = self.model.conf.input_dim
 
     @torch.no_grad()
@@ -147,8 +154,7 @@ class LightGlueMatcher:
                     f"LightGlue({self.model.conf.weights}) needs {self.input_dim}-D descriptors, "
                     f"got {f['descriptors'].shape[1]}-D."
                 )
-        dev = device()
-        data = {k: {n: t[None].to(dev) for n, t in f.items()} for k, f in
+        data = {k: {n: t[None].to(self.device) for n, t in f.items()} for k, f in
                 (("image0", f0), ("image1", f1))}
         pred = self.model(data)
         return pred["matches0"][0].cpu().numpy(), pred["matching_scores0"][0].cpu().numpy()
@@ -199,17 +205,25 @@ def mutual_nn(desc0: torch.Tensor, desc1: torch.Tensor, mask0: torch.Tensor, mas
     return matches0, scores0
 
 
-def _iter_matches(conf: dict, pairs: list[tuple[str, str]], cache: FeatureCache, ref_index: int
-                  ) -> Iterator[tuple[str, str, np.ndarray, np.ndarray]]:
-    """(a, b, matches0, scores0) for every pair, with the matcher of `conf['model']`."""
+def batch_size(model_conf: dict) -> int:
+    """Pairs matched at once: the mnn conf's batch (32 by default), LightGlue one by one."""
+    return model_conf.get("batch_size", 32) if model_conf["name"] == "mnn" else 1
+
+
+def _iter_matches(conf: dict, pairs: list[tuple[str, str]], cache: FeatureCache, ref_index: int,
+                  device: torch.device) -> Iterator[tuple[str, str, np.ndarray, np.ndarray]]:
+    """(a, b, matches0, scores0) for every pair, with the matcher of `conf['model']` on
+    `device`."""
     model_conf = conf["model"]
+    if not pairs:
+        return  # an idle rank builds no model
     if model_conf["name"] == "lightglue":
-        matcher = LightGlueMatcher(model_conf)
+        matcher = LightGlueMatcher(model_conf, device)
         for a, b in tqdm(pairs, desc="lightglue", smoothing=0.1):
             m, s = matcher(cache.get(a, 0), cache.get(b, ref_index))
             yield a, b, m, s
         return
-    bs = model_conf.get("batch_size", 32)
+    bs = batch_size(model_conf)
     with tqdm(total=len(pairs), desc="mnn", smoothing=0.1) as bar:
         for s in range(0, len(pairs), bs):
             batch = pairs[s:s + bs]
@@ -217,8 +231,8 @@ def _iter_matches(conf: dict, pairs: list[tuple[str, str]], cache: FeatureCache,
             f1 = [cache.get(b, ref_index) for _, b in batch]
             d0, m0 = _pad([f["descriptors"] for f in f0])
             d1, m1 = _pad([f["descriptors"] for f in f1])
-            dev = device()
-            matches0, scores0 = mutual_nn(d0.to(dev), d1.to(dev), m0.to(dev), m1.to(dev),
+            matches0, scores0 = mutual_nn(d0.to(device), d1.to(device), m0.to(device),
+                                          m1.to(device),
                                           model_conf.get("ratio_threshold"),
                                           model_conf.get("min_similarity"))
             matches0, scores0 = matches0.cpu().numpy(), scores0.cpu().numpy()
@@ -236,22 +250,26 @@ def main(
     matches: Path | None = None,
     features_ref: Path | None = None,
     overwrite: bool = False,
+    device: str | torch.device | None = None,
 ) -> Path:
     """Match the pairs of `pairs` into an hloc matches file; returns its path.
 
     Same signature as hloc's match_features.main: `features` is a path (then `matches` is
     required) or a features name in `export_dir`; the first image of a pair is read from
-    `features`, the second from `features_ref` (default: `features`). Conf, paths, pairs and
-    their image names are checked before the matcher is built.
+    `features`, the second from `features_ref` (default: `features`). Conf, device, paths,
+    pairs and their image names are checked before the matcher is built. Under torchrun each
+    rank matches a share of the pending pairs (`distributed.h5_share`); hloc's confs run on
+    rank 0 only.
     """
     check_conf(conf)
+    d = init_distributed(device)
     if isinstance(conf, str) and conf in confs:
         conf = confs[conf]
     if isinstance(conf, str) or conf.get("model", {}).get("name") not in MATCHERS:
         hloc = hloc_module("match_features")
         hconf = hloc.confs[conf] if isinstance(conf, str) else conf
-        return Path(hloc.main(hconf, Path(pairs), features, export_dir, matches, features_ref,
-                              overwrite))
+        return on_first_rank(d, lambda: Path(hloc.main(hconf, Path(pairs), features, export_dir,
+                                                       matches, features_ref, overwrite)))
     pairs = Path(pairs)
     if not (isinstance(features, Path) or Path(features).exists()):
         if export_dir is None:
@@ -272,17 +290,18 @@ def main(
     if not all_pairs:
         raise UserError(f"The pairs file {pairs} holds no pair: nothing to match.")
     check_names(all_pairs, features, features_ref)
-    with H5Appender(matches, REQUIRED, overwrite=overwrite) as output:
-        todo = pending_pairs(all_pairs, output.done)
-        if not todo:
+    model = conf["model"]
+    with h5_share(d, matches, REQUIRED, lambda done: sorted(pending_pairs(all_pairs, done)),
+                  overwrite=overwrite, chunk=batch_size(model)) as (output, share):
+        if not share.pending:
             logger.info("All %d pairs already in %s.", len(all_pairs), matches)
             return matches
-        logger.info("Matching %d pairs with %s into %s.", len(todo), conf["model"]["name"],
-                    matches)
-        todo.sort()
+        logger.info("Matching %d pairs with %s into %s%s.", len(share.items), model["name"],
+                    matches, rank_note(d, share))
         paths = [features] if features_ref == features else [features, features_ref]
         with FeatureCache(paths) as cache:
-            for a, b, m0, s0 in _iter_matches(conf, todo, cache, len(paths) - 1):
+            for a, b, m0, s0 in _iter_matches(conf, share.items, cache, len(paths) - 1,
+                                              d.device):
                 output.add(names_to_pair(a, b), {"matches0": m0.astype(np.int16),
                                                  "matching_scores0": s0.astype(np.float16)})
     logger.info("Finished matching into %s.", matches)
@@ -302,8 +321,10 @@ def cli(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("--conf", default=DEFAULT_CONF,
                         help=f"one of {sorted(confs)} (or an hloc conf name if hloc is installed)")
     parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--device", help="cpu, cuda or cuda:N (default: cuda if available)")
     args = parser.parse_args(argv)
     check_conf(args.conf, "--conf")
+    resolve_device(args.device)
     existing_file("--pairs", args.pairs)
     feats: Path | str = Path(args.features)
     if not feats.exists() and args.export_dir is not None:
@@ -317,7 +338,7 @@ def cli(argv: Sequence[str] | None = None) -> Path:
     output_dir("--export_dir", args.export_dir)
     check_h5_output("--matches", args.matches, [args.pairs, args.features, args.features_ref])
     return main(args.conf, args.pairs, feats, args.export_dir, args.matches, args.features_ref,
-                args.overwrite)
+                args.overwrite, args.device)
 
 
 if __name__ == "__main__":

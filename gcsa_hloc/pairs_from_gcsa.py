@@ -10,6 +10,9 @@ With `--reranker none` each query gets the list hloc gives, in the same order: s
 negative scores dropped, descending dot product. Unlike hloc, queries are written in sorted
 name order, the similarity is computed in bounded-memory chunks (1M-image databases), and a
 `num_matched` larger than the database warns and is capped instead of crashing.
+
+`--device` (default: CUDA when available) is where the learned re-rankers (csa, gcsa) run
+their network (their option "device"); retrieval stays on the CPU, in bounded-memory chunks.
 """
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ import torch
 from tqdm import tqdm
 
 from . import logger
+from .backends import resolve_device
 from .errors import (
     UnknownNameError, UserError, command, existing_dir, existing_file, is_number, output_file,
     positive,
@@ -66,6 +70,20 @@ def _check_conf(conf: dict | None) -> dict:
     if not (is_number(depth) and depth > 0):
         raise UserError(f"--frustum_max_depth must be a finite number > 0, not {depth!r}.")
     return conf
+
+
+def _reranker_conf(reranker: str, conf: dict, device: str | torch.device | None) -> dict:
+    """The re-ranker's options with the step's device for a re-ranker that runs a network
+    (one with a "device" option); UserError if --reranker_conf names another device."""
+    if "device" not in getattr(RERANKERS.get(reranker), "default_conf", {}):
+        return conf
+    if device is None and conf.get("device") is not None:
+        return conf  # --reranker_conf's own choice
+    dev = str(resolve_device(device))
+    if conf.get("device") not in (None, dev):
+        raise UserError(f"--device {dev} and the re-ranker option 'device' "
+                        f"{conf['device']!r} (--reranker_conf) disagree: give one of them.")
+    return {**conf, "device": dev}
 
 
 def _check_paths(descriptors: Path, db_descriptors: list[Path] | None, side_info: Path | None,
@@ -171,13 +189,16 @@ def main(
     side_info: Path | None = None,
     conf: dict | None = None,
     scores: Path | None = None,
+    device: str | torch.device | None = None,
 ) -> Path:
     """Write the pairs file `output`: per query (sorted), its top `num_matched` database images
-    after re-ranking the top `num_candidates` retrieved ones; optionally their `scores`.
+    after re-ranking the top `num_candidates` retrieved ones; optionally their `scores`. A
+    learned re-ranker runs on `device` (default: CUDA when available).
 
     Counts, options and paths are checked before anything is read, image names before any
     descriptor is; `output` and `scores` appear together or not at all."""
     conf = _check_conf(conf)
+    resolve_device(device)
     positive("--num_matched", num_matched)
     positive("--num_candidates", num_candidates)
     descriptors = Path(descriptors)
@@ -185,7 +206,8 @@ def main(
     db_paths = db_given or [descriptors]
     _check_paths(descriptors, db_given, side_info, checkpoint, db_model, [query_list, db_list],
                  Path(output), None if scores is None else Path(scores))
-    model = get_reranker(reranker, conf["reranker"], checkpoint)
+    model = get_reranker(reranker, _reranker_conf(reranker, conf["reranker"], device),
+                         checkpoint)
 
     listed: dict[Path, list[str]] = {}  # each file's names, listed once
     db_names = sorted(set(_db_names(db_model, db_prefix, db_list, db_paths, listed)))
@@ -291,6 +313,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--exclude_same_subsession", action="store_true")
     parser.add_argument("--reranker_conf", type=_json_object, default={},
                         help='re-ranker options as JSON, e.g. \'{"k": 3}\'')
+    parser.add_argument("--device", help="where csa/gcsa run: cpu, cuda or cuda:N (default: "
+                                         "cuda if available)")
     return parser.parse_args(argv)
 
 
@@ -308,6 +332,7 @@ def cli(argv: Sequence[str] | None = None) -> None:
         args.db_prefix, args.db_list, args.db_model, args.db_descriptors,
         reranker=args.reranker, num_candidates=args.num_candidates,
         checkpoint=args.checkpoint, side_info=args.side_info, conf=conf, scores=args.scores,
+        device=args.device,
     )
 
 

@@ -35,7 +35,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import shutil
 import zlib
 from dataclasses import dataclass, replace
@@ -51,6 +50,7 @@ from tqdm import tqdm
 
 from . import logger
 from .affinity import WITH_QUERY, batch_affinities, check_names
+from .distributed import Dist, init_distributed
 from .errors import UnknownNameError, UserError, about, command, existing_file
 from .evaluate import retrieval_metrics
 from .io import atomic_path
@@ -76,31 +76,6 @@ class Stage:
     epochs: int
     radio_dropout: float = 0.0
     query_radio_dropout: float = 0.0
-
-
-@dataclass
-class Dist:
-    """Process group position (rank 0 of 1 without torchrun) and the device to train on."""
-
-    rank: int
-    world: int
-    device: torch.device
-
-
-def init_distributed(device: str | None = None) -> Dist:
-    """Join the torchrun process group if there is one (nccl on GPUs, gloo on CPUs)."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    cuda = torch.cuda.is_available() if device is None else device.startswith("cuda")
-    if world > 1:
-        if not dist.is_initialized():
-            dist.init_process_group("nccl" if cuda else "gloo")
-        rank = dist.get_rank()
-        if cuda:
-            local = int(os.environ.get("LOCAL_RANK", "0"))
-            torch.cuda.set_device(local)
-            return Dist(rank, world, torch.device("cuda", local))
-        return Dist(rank, world, torch.device("cpu"))
-    return Dist(0, 1, torch.device(device or ("cuda" if cuda else "cpu")))
 
 
 def fit_to_labels(conf: dict, labels: Path, flag: str | None = None) -> dict:

@@ -15,6 +15,11 @@ session files, and the keys of the steps before it. A re-run with the same input
 nothing, a changed input recomputes what depends on it, and h5 outputs are appended in place
 (locked, resumable), so concurrent runs into one `--outputs` share their work safely. The
 report goes to `--outputs/results/<scene folder name>/`.
+
+`--device` (default: CUDA when available) is passed to every step that runs a network. On CUDA
+the labels are matched with LightGlue (`--matcher`, the mission's ground truth) and GCSA trains
+with the paper's `lamar` conf; on the CPU with the ~100x faster `mnn` and the `cpu` conf;
+`--label_matcher` / `--train_conf` override either (`device_defaults`).
 """
 from __future__ import annotations
 
@@ -26,6 +31,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterator, Sequence
 
 import numpy as np
+import torch
 
 from gcsa_hloc import (
     features,
@@ -43,6 +49,7 @@ from gcsa_hloc import (
     triangulation,
     visualization,
 )
+from gcsa_hloc.backends import resolve_device
 from gcsa_hloc.capture import Capture, ImageRecord, read_trajectories
 from gcsa_hloc.evaluate import (POSE_THRESHOLDS, lamar_pose_errors, pose_errors, pose_recall,
                                 ranked_relevance, retrieval_metrics)
@@ -134,9 +141,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--max_keypoints", type=int, help="override the local feature conf's")
     parser.add_argument("--global_features", default=global_features.DEFAULT_CONF)
     parser.add_argument("--matcher", default=matching.DEFAULT_CONF)
-    parser.add_argument("--label_matcher", default="mnn",
-                        help="matcher of the ground-truth labelling (LightGlue is exact but slow)")
-    parser.add_argument("--train_conf", default="cpu", choices=sorted(train_conf.CONFS))
+    parser.add_argument("--label_matcher",
+                        help="matcher of the ground-truth labelling (default: --matcher on CUDA, "
+                             "mnn on the CPU: LightGlue is exact but slow there)")
+    parser.add_argument("--train_conf", choices=sorted(train_conf.CONFS),
+                        help="default: lamar on CUDA, cpu on the CPU")
+    parser.add_argument("--device", help="cpu, cuda or cuda:N for every step that runs a "
+                                         "network (default: cuda if available)")
     parser.add_argument("--num_candidates", type=int, default=100)
     parser.add_argument("--num_pairs_map", type=int, default=5)
     parser.add_argument("--num_loc", type=int, nargs="+", default=[1, 10])
@@ -160,6 +171,21 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--no_pictures", action="store_true",
                         help="skip the example, matches and floor-map PNGs beside the JSON")
     return parser.parse_args(argv)
+
+
+def device_defaults(device: torch.device, label_matcher: str | None, train_conf_name: str | None,
+                    matcher: str) -> tuple[str, str]:
+    """(label matcher, train conf) where the flags leave them None: on CUDA LightGlue labels
+    (`matcher`, that of the local features) and the paper's `lamar` conf, on the CPU the fast
+    `mnn` and the `cpu` conf; the choice and its reason are logged."""
+    cuda = device.type == "cuda"
+    chosen = (label_matcher or (matcher if cuda else "mnn"),
+              train_conf_name or ("lamar" if cuda else "cpu"))
+    if label_matcher is None or train_conf_name is None:
+        logger.info("%s: labelling with %s and training with the %s conf (give --label_matcher "
+                    "/ --train_conf to change).", f"CUDA ({device})" if cuda else "No CUDA",
+                    *chosen)
+    return chosen
 
 
 def resolve_rerankers(names: Sequence[str]) -> list[str]:
@@ -221,7 +247,7 @@ def extract_features(run: Run, conf: dict | str) -> Step:
                           images=run.steps.images(run.image_dir))
     with run.timer("local features"):
         features.main(conf, run.image_dir, image_list=run.map_names + run.query_names,
-                      feature_path=step / "features.h5")
+                      feature_path=step / "features.h5", device=run.args.device)
     return step.finish()
 
 
@@ -232,7 +258,7 @@ def describe_globally(run: Run, feats: Step, conf: dict | str) -> Step:
     with run.timer("global descriptors"):
         global_features.main(conf, feats / "features.h5", image_list=run.map_names + run.query_names,
                              global_path=step / "global-feats.h5", fit_list=run.map_names,
-                             image_dir=run.image_dir)
+                             image_dir=run.image_dir, device=run.args.device)
     return step.finish()
 
 
@@ -251,7 +277,8 @@ def match(run: Run, feats: Step, conf_name: str, pairs: Path, what: str) -> Step
     conf = matching.confs.get(conf_name, conf_name)
     step = run.steps.step("matches", conf_name, conf, features=feats)
     with run.timer(what):
-        matching.main(conf, pairs, feats / "features.h5", matches=step / "matches.h5")
+        matching.main(conf, pairs, feats / "features.h5", matches=step / "matches.h5",
+                      device=run.args.device)
     return step.finish()
 
 
@@ -269,7 +296,7 @@ def build_map(run: Run, feats: Step, glob: Step, side: Step) -> tuple[Step, Step
             pairs_from_gcsa.main(glob / "global-feats.h5", pairs / "pairs.txt", n,
                                  query_list=run.map_names, db_list=run.map_names, reranker="none",
                                  num_candidates=100, side_info=side / "side_info.h5",
-                                 conf={"frustum_filter": True})
+                                 conf={"frustum_filter": True}, device=run.args.device)
         pairs.finish()
     matches = match(run, feats, run.args.matcher, pairs / "pairs.txt", "map matching")
     sfm = run.steps.step("sfm", "triangulation", {"max_error": 4.0, "seed": run.args.seed},
@@ -305,7 +332,8 @@ def label(run: Run, feats: Step, glob: Step, mode: str) -> Step:
                               step / "labels.npz", mode=mode, num_candidates=conf["num_candidates"],
                               max_queries=conf["max_queries"], matcher=args.label_matcher,
                               matches=label_matches / "matches.h5", seed=args.seed,
-                              map_session=args.map_session, query_sessions=run.evaluated)
+                              map_session=args.map_session, query_sessions=run.evaluated,
+                              device=args.device)
             if not val:
                 ground_truth.split_labels(step / "labels.npz", step / "labels-fit.npz",
                                           step / "labels-select.npz", SELECT_FRACTION, args.seed)
@@ -323,7 +351,7 @@ def train_reranker(run: Run, method: str, labels: Step, glob: Step, side: Step,
         with run.timer(f"training ({method})"):
             train.main(conf, labels / "labels-fit.npz", [labels / "labels-select.npz"],
                        [glob / "global-feats.h5"], step.dir, side_info=side / "side_info.h5",
-                       method=method, descriptor_conf=descriptor_conf)
+                       method=method, descriptor_conf=descriptor_conf, device=run.args.device)
     return step.finish()
 
 
@@ -341,7 +369,7 @@ def rank(run: Run, name: str, glob: Step, side: Step, checkpoint: str | None,
             pairs_from_gcsa.main(glob / "global-feats.h5", step / "pairs.txt", args.num_candidates,
                                  query_list=run.query_names, db_list=run.map_names, reranker=name,
                                  num_candidates=args.num_candidates, checkpoint=checkpoint_path,
-                                 side_info=side / "side_info.h5")
+                                 side_info=side / "side_info.h5", device=args.device)
             write_top_pairs(step / "pairs.txt", args.num_loc)
         step.finish()
     return step
@@ -491,6 +519,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     descriptors, ...) is checked as early as it can be and ends in one `error:` line and exit 1
     (see gcsa_hloc.errors); Ctrl-C ends in one line, and a re-run resumes."""
     args = parse_args(argv)
+    args.label_matcher, args.train_conf = device_defaults(
+        resolve_device(args.device), args.label_matcher, args.train_conf, args.matcher)
     check_args(args)
     return run(args)
 

@@ -173,10 +173,9 @@ def test_lightglue_on_tiny_scene(tiny_scene, tmp_path_factory, tmp_path):
 
 KILL_AFTER = """
 import os, signal, sys
-from functools import partial
-from gcsa_hloc import matching
+from gcsa_hloc import distributed, matching
 from gcsa_hloc.io import H5Appender
-matching.H5Appender = partial(H5Appender, batch_size=8)  # flush often: the test kills mid-step
+distributed.H5Appender = lambda *a, **k: H5Appender(*a, **{**k, "batch_size": 8})  # flush often
 calls, mnn = [0], matching.mutual_nn
 def dying(*args, **kwargs):
     calls[0] += 1

@@ -11,6 +11,8 @@ import math
 import torch
 from torch import Tensor
 
+from ..threads import single_threaded
+
 
 def camera_heading(cam_to_world: Tensor) -> Tensor:
     """Heading (yaw) (...,) in radians, counter-clockwise from +x, of camera-to-world (..., 4, 4).
@@ -21,9 +23,11 @@ def camera_heading(cam_to_world: Tensor) -> Tensor:
     return torch.atan2(T[..., 1, 2], T[..., 0, 2])
 
 
-# Pairs per chunk in `sector_overlap`: bounded, cache-friendly temporaries for its ~150
-# element-wise ops, whatever the number of pairs.
+# Pairs per chunk in `sector_overlap`: bounded temporaries (a few MB) whatever the number of pairs.
 _PAIR_CHUNK = 32768
+# Signs of the 9 arc segments of `_arc_segments`: the allowed arc, minus the 4 copies of the
+# two forbidden arcs, plus their 4 pairwise intersections (inclusion-exclusion).
+_ARC_SIGNS = (1.0, -1.0, -1.0, -1.0, -1.0, 1.0, 1.0, 1.0, 1.0)
 
 
 def _wrap(angle: Tensor) -> Tensor:
@@ -31,109 +35,103 @@ def _wrap(angle: Tensor) -> Tensor:
     return angle - 2 * math.pi * torch.round(angle / (2 * math.pi))
 
 
-def _segment(lo: Tensor, hi: Tensor, h: float, G) -> Tensor:
-    """G(b) - G(a) over [a, b] = [lo, hi] ∩ [-h, h], 0 if empty (no boolean ops: they are slow
-    on CPU; clamping also keeps trig away from infinite sentinels)."""
-    lo = lo.clamp(-h, h)
-    return G(torch.maximum(hi.clamp(-h, h), lo)) - G(lo)
-
-
-def _arc_integral(
-    h: float, allowed_c: Tensor, allowed_half: Tensor, forbid: list[tuple[Tensor, Tensor]], G
-) -> Tensor:
-    """∫ dG over {t in [-h, h] : |t - allowed_c| <= allowed_half} minus the open arcs
-    |t - c| < half of `forbid` (two (c, half) pairs, angles modulo 2 pi, h < pi/2).
+def _arc_segments(h: float, allowed_c: Tensor, allowed_half: Tensor, forbid_c: Tensor,
+                  forbid_half: Tensor) -> tuple[Tensor, Tensor]:
+    """Clamped segments (lo, hi) (..., 9, P) of {t in [-h, h] : |t - allowed_c| <= allowed_half}
+    (..., P) minus the open arcs |t - c| < half of `forbid_c`, `forbid_half` (..., 2, P) (angles
+    modulo 2 pi, h < pi/2); weighted by `_ARC_SIGNS` they integrate over that set.
 
     Centres are wrapped to [-pi, pi]; with allowed_half <= pi/2 only the unshifted allowed arc
     meets [-h, h], and of a forbidden arc (half <= pi) only the unshifted copy and the one
     shifted towards 0 by 2 pi do. The forbidden arcs are removed by inclusion-exclusion over
-    these copies. `G(t)` is the antiderivative along the arc.
+    these copies. An empty segment has lo == hi (no boolean ops; clamping keeps trig away from
+    sentinels). Pairs are the last, contiguous dimension: few ops, each vectorised over pairs.
     """
     lo, hi = allowed_c - allowed_half, allowed_c + allowed_half
-    total = _segment(lo, hi, h, G)
-    pieces = []
-    for c, half in forbid:
-        other = c - torch.copysign(torch.full_like(c, 2 * math.pi), c)
-        copies = [(torch.maximum(lo, x - half), torch.minimum(hi, x + half)) for x in (c, other)]
-        for a, b in copies:
-            total = total - _segment(a, b, h, G)
-        pieces.append(copies)
-    for a0, b0 in pieces[0]:
-        for a1, b1 in pieces[1]:
-            total = total + _segment(torch.maximum(a0, a1), torch.minimum(b0, b1), h, G)
-    return total
+    shifted = forbid_c - torch.copysign(torch.full_like(forbid_c, 2 * math.pi), forbid_c)
+    copies = torch.stack([forbid_c, shifted], -2)  # (..., 2 arcs, 2 copies, P)
+    f_lo = torch.maximum(lo[..., None, None, :], copies - forbid_half[..., None, :])
+    f_hi = torch.minimum(hi[..., None, None, :], copies + forbid_half[..., None, :])
+    both_lo = torch.maximum(f_lo[..., 0, :, None, :], f_lo[..., 1, None, :, :])  # (..., 2, 2, P)
+    both_hi = torch.minimum(f_hi[..., 0, :, None, :], f_hi[..., 1, None, :, :])
+    seg_lo = torch.cat([lo[..., None, :], f_lo.flatten(-3, -2), both_lo.flatten(-3, -2)], -2)
+    seg_hi = torch.cat([hi[..., None, :], f_hi.flatten(-3, -2), both_hi.flatten(-3, -2)], -2)
+    seg_lo = seg_lo.clamp(-h, h)
+    return seg_lo, torch.maximum(seg_hi.clamp(-h, h), seg_lo)
 
 
 def _overlap_in_frame_of_a(
     wx: Tensor, wy: Tensor, gamma: Tensor, cg: Tensor, sg: Tensor, r: float, h: float
 ) -> Tensor:
     """Intersection area / sector area for b at apex (wx, wy), heading gamma (cos cg, sin sg)
-    in the frame of a (apex at the origin, heading +x); 1-D tensors."""
+    in the frame of a (apex at the origin, heading +x); 1-D tensors.
+
+    Green's theorem, area = 1/2 oint x dy - y dx: a's arc inside b contributes r^2/2 dt; b's arc
+    inside a (parameter t = theta - gamma) r^2/2 dt + r/2 d(wx sin(theta) - wy cos(theta)); b's
+    edges inside a (w + s e, s in [t0, t1]) (w x e) (t1 - t0) / 2. a's edges contribute nothing.
+    """
+    kw = dict(dtype=wx.dtype, device=wx.device)
     d2 = wx * wx + wy * wy
     omega = torch.atan2(wy, wx)
     kappa = torch.acos((d2.sqrt() / (2 * r)).clamp(max=1.0))
     ch, sh = math.cos(h), math.sin(h)
-    # Edge lines through the apexes: outward normals n_a (constants) and n_b (rotated by gamma)
-    # at angles psi; b's lines are n_b . x = n_b . w, a's lines n_a . x = 0.
-    na = ((-sh, ch), (-sh, -ch))
-    psi_a = (h + math.pi / 2, -h - math.pi / 2)
-    nb = [(cg * nx - sg * ny, sg * nx + cg * ny) for nx, ny in na]
-    c_b = [nx * wx + ny * wy for nx, ny in nb]
-    c_a = [nx * wx + ny * wy for nx, ny in na]
+    # a's edge lines n_a . x = 0 (outward normals at angles psi_a), one per row; b's lines
+    # n_b . x = n_b . w (n_a rotated by gamma).
+    na_x, na_y = torch.tensor([[-sh], [-sh]], **kw), torch.tensor([[ch], [-ch]], **kw)
+    psi_a = torch.tensor([[h + math.pi / 2], [-h - math.pi / 2]], **kw)
+    c_b = (cg * na_x - sg * na_y) * wx + (sg * na_x + cg * na_y) * wy  # (2, P)
+    c_a = na_x * wx + na_y * wy
 
-    # a's arc inside b: |phi - omega| <= kappa (b's disk), cos(phi - psi_b) <= c_b / r.
-    area = _arc_integral(
-        h, omega, kappa,
-        [(_wrap(gamma + psi_a[k]), torch.acos((c_b[k] / r).clamp(-1.0, 1.0))) for k in range(2)],
-        lambda t: (r * r / 2) * t,
-    )
+    # Row 0, a's arc inside b: |phi - omega| <= kappa (b's disk), cos(phi - psi_b) <= c_b / r.
+    # Row 1, b's arc inside a: |t - (omega + pi - gamma)| <= kappa, cos(t + gamma - psi_a) <= -c_a / r.
+    seg_lo, seg_hi = _arc_segments(
+        h, torch.stack([omega, _wrap(omega + math.pi - gamma)]), kappa,
+        torch.stack([_wrap(gamma + psi_a), _wrap(psi_a - gamma)]),
+        torch.acos((torch.stack([c_b, -c_a]) / r).clamp(-1.0, 1.0)))
+    signs = torch.tensor(_ARC_SIGNS, **kw)[:, None]
+    area = (r * r / 2) * ((seg_hi - seg_lo) * signs).sum((0, 1))
+    theta = torch.cat([seg_hi[1], seg_lo[1]]) + gamma  # b's arc ends, back to angles (18, P)
+    trig = wx * torch.sin(theta) - wy * torch.cos(theta)
+    area = area + (r / 2) * ((trig[:9] - trig[9:]) * signs).sum(0)
 
-    # b's arc inside a (parameter theta - gamma): |theta - omega - pi| <= kappa (a's disk),
-    # cos(theta - psi_a) <= -n_a . w / r.
-    def G_b(t: Tensor) -> Tensor:
-        th = t + gamma
-        return (r * r * th + r * (wx * torch.sin(th) - wy * torch.cos(th))) / 2
-
-    area = area + _arc_integral(
-        h, _wrap(omega + math.pi - gamma), kappa,
-        [(_wrap(psi_a[k] - gamma), torch.acos((-c_a[k] / r).clamp(-1.0, 1.0))) for k in range(2)],
-        G_b,
-    )
     # b's edges inside a: w + t e, t in [0, r], clipped by a's disk and a's two half-planes;
-    # e at gamma - h is traversed outward (+), e at gamma + h inward (-).
-    for sign, (ex, ey) in ((1.0, (cg * ch + sg * sh, sg * ch - cg * sh)),
-                           (-1.0, (cg * ch - sg * sh, sg * ch + cg * sh))):
-        we = wx * ex + wy * ey
-        root = (we * we - d2 + r * r).clamp(min=0).sqrt()
-        t0, t1 = (-we - root).clamp(min=0), (root - we).clamp(max=r)
-        for (nx, ny), nw in zip(na, c_a):
-            ne = nx * ex + ny * ey
-            bound = -nw / ne
-            t1 = torch.where(ne > 0, torch.minimum(t1, bound), t1)
-            t0 = torch.where(ne < 0, torch.maximum(t0, bound), t0)
-            t1 = torch.where((ne == 0) & (nw > 0), t0, t1)
-        area = area + sign * (wx * ey - wy * ex) * (t1 - t0).clamp(min=0) / 2
+    # e at gamma - h (row 0) is traversed outward (+), e at gamma + h (row 1) inward (-).
+    ex = torch.stack([cg * ch + sg * sh, cg * ch - sg * sh])  # (2 edges, P)
+    ey = torch.stack([sg * ch - cg * sh, sg * ch + cg * sh])
+    we = wx * ex + wy * ey
+    root = (we * we - d2 + r * r).clamp(min=0).sqrt()
+    t0, t1 = (-we - root).clamp(min=0), (root - we).clamp(max=r)
+    ne = ex[:, None] * na_x + ey[:, None] * na_y  # (edge, line, P)
+    bound = -c_a / ne
+    t1 = torch.minimum(t1, torch.where(ne > 0, bound, math.inf).amin(1))
+    t0 = torch.maximum(t0, torch.where(ne < 0, bound, -math.inf).amax(1))
+    outside = ((ne == 0) & (c_a > 0)).any(1)  # parallel to one of a's lines, beyond it
+    length = torch.where(outside, 0.0, (t1 - t0).clamp(min=0))
+    cross = (wx * ey - wy * ex) * length
+    area = area + (cross[0] - cross[1]) / 2
     return (area / (h * r * r)).clamp(0.0, 1.0)
 
 
 def _separated(wx: Tensor, wy: Tensor, cg: Tensor, sg: Tensor, r: float, h: float) -> Tensor:
     """Cheap sufficient test that sectors a (frame origin, heading +x) and b (apex w, heading
     gamma) are disjoint: farther than 2 r apart, or one lies beyond an edge line of the other."""
+    kw = dict(dtype=wx.dtype, device=wx.device)
     ch, sh = math.cos(h), math.sin(h)
-    far = wx * wx + wy * wy > 4 * r * r
-    ends_b = ((cg * ch + sg * sh, sg * ch - cg * sh), (cg * ch - sg * sh, sg * ch + cg * sh))
-    for nx, ny in ((-sh, ch), (-sh, -ch)):  # a's lines n . x = 0, a inside n . x <= 0
-        ends = torch.minimum(nx * ends_b[0][0] + ny * ends_b[0][1],
-                             nx * ends_b[1][0] + ny * ends_b[1][1])
-        reach = torch.where(-(nx * cg + ny * sg) >= ch, -1.0, ends).clamp(max=0)  # min over b's arc
-        far |= nx * wx + ny * wy + r * reach > 0
-        bx, by = cg * nx - sg * ny, sg * nx + cg * ny  # b's line n_b . (x - w) = 0
-        ends = torch.minimum(bx * ch + by * sh, bx * ch - by * sh)  # n_b . u(+-h)
-        reach = torch.where(-bx >= ch, -1.0, ends).clamp(max=0)  # min over a's arc of n_b . u
-        far |= -(bx * wx + by * wy) + r * reach > 0
-    return far
+    n_x, n_y = torch.tensor([[-sh], [-sh]], **kw), torch.tensor([[ch], [-ch]], **kw)  # n . x = 0
+    # b beyond a's line: n . w + r min over b's arc of n . u (its ends, or -1 where the arc
+    # holds -n) > 0; a beyond b's line likewise with b's normals (n rotated by gamma).
+    ends = torch.minimum((cg * ch + sg * sh) * n_x + (sg * ch - cg * sh) * n_y,
+                         (cg * ch - sg * sh) * n_x + (sg * ch + cg * sh) * n_y)
+    reach = torch.where(-(n_x * cg + n_y * sg) >= ch, -1.0, ends).clamp(max=0)
+    beyond_a = n_x * wx + n_y * wy + r * reach > 0
+    b_x, b_y = cg * n_x - sg * n_y, sg * n_x + cg * n_y
+    ends = torch.minimum(b_x * ch + b_y * sh, b_x * ch - b_y * sh)
+    reach = torch.where(-b_x >= ch, -1.0, ends).clamp(max=0)
+    beyond_b = -(b_x * wx + b_y * wy) + r * reach > 0
+    return (wx * wx + wy * wy > 4 * r * r) | (beyond_a | beyond_b).any(0)
 
 
+@single_threaded()  # many small element-wise ops: gcsa_hloc.threads
 def sector_overlap(
     center_a: Tensor, heading_a: Tensor, center_b: Tensor, heading_b: Tensor,
     radius: float, angle: float = math.pi / 2, dtype: torch.dtype = torch.float64,
@@ -175,6 +173,7 @@ def sector_overlap(
     return out.reshape(shape)
 
 
+@single_threaded()  # many small element-wise ops: gcsa_hloc.threads
 def fov_overlap_views(
     position_a: Tensor, heading_a: Tensor, position_b: Tensor, heading_b: Tensor,
     radius: float = 10.0, angle: float = math.pi / 2, max_dz: float | None = 3.0,
@@ -204,6 +203,7 @@ def fov_overlap_views(
     return overlap
 
 
+@single_threaded()  # many small element-wise ops: gcsa_hloc.threads
 def fov_overlap(
     cam_to_world_a: Tensor, cam_to_world_b: Tensor, radius: float = 10.0,
     angle: float = math.pi / 2, max_dz: float | None = 3.0,
