@@ -36,18 +36,22 @@ def run(argv: list[str], processes: int) -> float:
     return time.perf_counter() - start
 
 
+def datasets(fd: h5py.File) -> list[str]:
+    """Paths of every dataset in an h5 file, sorted."""
+    names: list[str] = []
+    fd.visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) else None)
+    return sorted(names)
+
+
 def compare(a: Path, b: Path) -> str:
     """How far two hloc h5 files are apart: same items, max |difference|, identical matches."""
     with h5py.File(a, "r") as fa, h5py.File(b, "r") as fb:
-        items: dict[str, tuple] = {}
-        fa.visititems(lambda n, o: items.setdefault(n, o[()]) if isinstance(o, h5py.Dataset) else None)
-        names_b: list[str] = []
-        fb.visititems(lambda n, o: names_b.append(n) if isinstance(o, h5py.Dataset) else None)
-        if sorted(items) != sorted(names_b):
-            return "different items"
+        names_a, names_b = datasets(fa), datasets(fb)
+        if names_a != names_b:
+            return f"different items ({len(names_a)} vs {len(names_b)} datasets)"
         diff, same, total = 0.0, 0, 0
-        for name, value in items.items():
-            other = fb[name][()]
+        for name in names_a:
+            value, other = fa[name][()], fb[name][()]
             if name.endswith("matches0"):
                 same, total = same + int((value == other).sum()), total + value.size
             elif value.dtype.kind == "f":

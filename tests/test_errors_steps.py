@@ -158,6 +158,15 @@ def non_empty(t: Path) -> Path:
     return t / "mine"
 
 
+
+def device_cases(label: str, device: str, says: str) -> list[Case]:
+    """`--device <device>` refused, naming the flag, by every step that runs a network."""
+    steps = (("features", FEATS, feats), ("global", GLOBAL, glob), ("matching", MATCH, match),
+             ("gt", GT, gt))
+    return [Case(f"{name}-{label}", module, lambda g, t, run=run: run(g, t, device=device),
+                 lambda g, t: [f"--device {device}", says]) for name, module, run in steps]
+
+
 CASES = [
     # features
     Case("features-unknown-conf-before-images", FEATS,
@@ -217,14 +226,7 @@ CASES = [
          lambda g, t: gt(g, t, features=feature_subset(t, g, map_names(g)[:3])),
          lambda g, t: [t / "feats-subset.h5"]),
     # --device: a CUDA device this machine lacks (none, or fewer than 100 GPUs)
-    Case("features-device-absent", FEATS, lambda g, t: feats(g, t, device="cuda:99"),
-         lambda g, t: ["--device cuda:99", "CUDA"]),
-    Case("global-device-absent", GLOBAL, lambda g, t: glob(g, t, device="cuda:99"),
-         lambda g, t: ["--device cuda:99", "CUDA"]),
-    Case("matching-device-absent", MATCH, lambda g, t: match(g, t, device="cuda:99"),
-         lambda g, t: ["--device cuda:99", "CUDA"]),
-    Case("gt-device-absent", GT, lambda g, t: gt(g, t, device="cuda:99"),
-         lambda g, t: ["--device cuda:99", "CUDA"]),
+    *device_cases("device-absent", "cuda:99", "CUDA"),
     # localize
     Case("loc-missing-model", LOC, lambda g, t: loc(g, t, reference_sfm=t / "nope"),
          lambda g, t: ["--reference_sfm", t / "nope"]),
@@ -296,14 +298,7 @@ IN_PROCESS = [
          lambda g, t: ["--output", g.labels_val], watch=lambda g, t: [t, g.labels_val]),
     Case("export-output-not-an-export", EXPORT, lambda g, t: export(g, t, output=non_empty(t)),
          lambda g, t: ["--output", t / "mine"]),
-    Case("features-unknown-device", FEATS, lambda g, t: feats(g, t, device="meta"),
-         lambda g, t: ["--device meta", "unknown device"]),
-    Case("global-unknown-device", GLOBAL, lambda g, t: glob(g, t, device="meta"),
-         lambda g, t: ["--device meta", "unknown device"]),
-    Case("matching-unknown-device", MATCH, lambda g, t: match(g, t, device="meta"),
-         lambda g, t: ["--device meta", "unknown device"]),
-    Case("gt-unknown-device", GT, lambda g, t: gt(g, t, device="meta"),
-         lambda g, t: ["--device meta", "unknown device"]),
+    *device_cases("unknown-device", "meta", "unknown device"),
     Case("loc-lamar-output-without-scene", LOC,
          lambda g, t: loc(g, t, scene=None, query_sessions=None, lamar_output=t / "l.txt",
                           queries=text(t, "q.txt", "q.jpg PINHOLE 320 240 1 1 1 1\n")),
