@@ -29,6 +29,7 @@ import torch
 from tqdm import tqdm
 
 from . import logger, report
+from .backends import resolve_device
 from .errors import UnknownNameError, UserError, command, existing_file, output_file, positive
 from .geometry import rotation_error_deg
 from .io import read_results
@@ -202,7 +203,7 @@ def main(
     gcsa, picks the class); `confs`: registry name -> conf overrides.
     """
     output = Path(output)
-    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    device = resolve_device(device)
     if rerankers is None:
         names = [n for n in RERANKERS if n not in LEARNED]
         if side_info is None:
@@ -269,20 +270,6 @@ def _key_value(text: str) -> tuple[str, str]:
     return key, value
 
 
-def _device(name: str | None) -> str | None:
-    """`name` if torch knows the device and it is available here; UserError naming --device."""
-    if name is None:
-        return None
-    try:
-        device = torch.device(name)
-    except RuntimeError:
-        raise UserError(f"--device: unknown torch device {name!r} (e.g. cpu, cuda, cuda:0).") \
-            from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise UserError(f"--device: {name} asked for, but CUDA is not available here.")
-    return name
-
-
 @command
 def cli(argv: Sequence[str] | None = None) -> dict:
     """Entry point of `python -m gcsa_hloc.evaluate`; bad input exits with one error line.
@@ -322,7 +309,7 @@ def cli(argv: Sequence[str] | None = None) -> dict:
         parser.error("give --gt, --global_descriptors and --output (or --results and "
                      "--poses_gt)")
     positive("--batch_size", args.batch_size)
-    device = _device(args.device)
+    device = resolve_device(args.device)
     for flag, paths in (("--gt", args.gt), ("--global_descriptors", args.global_descriptors),
                         ("--side_info", [args.side_info]),
                         ("--checkpoints", [Path(v) for _, v in args.checkpoints])):

@@ -58,7 +58,7 @@ from .labels import Split, Table, load_table
 from .loss import CSALoss, ap_loss
 from .model import GCSA, read_checkpoint, save_checkpoint
 from .train_conf import CONFS, TrainConf, add_conf_arguments, conf_from_args
-from .train_inputs import (absent_side_information, check_descriptor_conf, check_device,
+from .train_inputs import (absent_side_information, check_descriptor_conf,
                            check_h5_images, check_output, data_identity, labelled_images,
                            read_labels)
 
@@ -384,8 +384,7 @@ def main(
     with about("--stage1_checkpoint"):
         w_ckpt = None if stage1_checkpoint is None else read_checkpoint(stage1_checkpoint)
     final = output / f"{method}.pt"
-    check_device(device)
-    d = init_distributed(device)
+    d = init_distributed(device)  # refuses an unknown or absent --device
     table, splits = load_table([train, *val], global_descriptors, side_info, d.device)
     if affinities:
         dropped = absent_side_information(affinities, table.side, side_info)

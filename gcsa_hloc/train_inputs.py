@@ -11,7 +11,6 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-import torch
 
 from . import logger
 from .affinity import NEEDS
@@ -26,19 +25,6 @@ def read_labels(path: Path | str, flag: str | None = None) -> dict[str, np.ndarr
     existing_file(flag or "labels", path)
     with about(flag):
         return load_labels(path)
-
-
-def check_device(device: str | None) -> None:
-    """Refuse a --device that torch does not know or this machine lacks."""
-    if device is None:
-        return
-    try:
-        torch.device(device)
-    except RuntimeError:
-        raise UnknownNameError(f"--device: unknown device {device!r} (cpu, cuda, cuda:0, ...).") \
-            from None
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise UserError(f"--device {device}: this machine has no CUDA device.")
 
 
 def check_descriptor_conf(ckpt: dict, path: Path, descriptor_conf: dict) -> None:

@@ -16,6 +16,7 @@ from torch import Tensor
 
 from .. import logger
 from ..affinity import NEEDS, batch_affinities, check_conf, check_names, official_conf
+from ..backends import resolve_device
 from ..errors import FormatError, UserError
 from ..model import is_official, load_checkpoint
 from .base import Reranker, order_by
@@ -32,9 +33,8 @@ class GCSAReranker(Reranker):
         if checkpoint is None:
             raise UserError(f"Re-ranker {self.name} needs a checkpoint (--checkpoint).")
         self.checkpoint = Path(checkpoint)
-        device = self.conf["device"] or ("cuda" if torch.cuda.is_available() else "cpu")
-        self.model, ckpt = load_checkpoint(self.checkpoint, map_location=device)
-        self.device = torch.device(device)
+        self.device = resolve_device(self.conf["device"], self.device_flag)
+        self.model, ckpt = load_checkpoint(self.checkpoint, map_location=self.device)
         self.affinity = list(ckpt.get("affinity") or [])
         try:
             check_names(self.affinity)
@@ -88,14 +88,12 @@ class GCSAReranker(Reranker):
                                 f"(--reranker_conf) must be an object, not {affinity_conf!r}.")
             check_conf(affinity_conf)
         if device is not None:
-            try:
-                kind = torch.device(device).type
-            except (RuntimeError, TypeError):
-                raise UserError(f"Option 'device' of re-ranker {self.name} (--reranker_conf) is "
-                                f"not a torch device: {device!r}.") from None
-            if kind == "cuda" and not torch.cuda.is_available():
-                raise UserError(f"Option 'device' of re-ranker {self.name} (--reranker_conf) is "
-                                f"{device!r}, but no CUDA device is available.")
+            resolve_device(device, self.device_flag)
+
+    @property
+    def device_flag(self) -> str:
+        """How an error about the option 'device' names it."""
+        return f"Option 'device' of re-ranker {self.name} (--reranker_conf)"
 
     def check_affinity(self, affinity: list[str]) -> None:
         """UserError if this re-ranker cannot use a checkpoint with these affinities."""
