@@ -8,7 +8,8 @@ References (shapely is a benchmark extra, `pip install shapely`):
 Cameras: 127 per block in a 30 m x 30 m area (LaMAR-like r = 10 m, 90 degrees, no height cut)
 plus near-coincident apexes and exactly facing / back-to-back pairs. Prints time per block and
 the max absolute error of each method against "shapely fine", measured in one run, at each
-torch thread count, idle and with a busy second process (`--loads`: its threads).
+torch thread count, idle and with a busy second process (`--loads`: its threads). Ours is timed
+on one block at a time and, as the re-ranker calls it, on a batch of 32 blocks (per block).
 
     python benchmarks/fov_overlap.py [--blocks 2] [--threads 1 2] [--loads 0 2]
 """
@@ -26,7 +27,7 @@ from cpu_load import busy, load_label
 from gcsa_hloc.affinity import positional_db
 from gcsa_hloc.geometry import fov_overlap
 
-N, R = 127, 10.0
+N, R, BATCH = 127, 10.0, 32
 
 
 def sector_polygon(x: float, y: float, heading: float, points: int):
@@ -72,6 +73,11 @@ def main(blocks: int = 2, threads: tuple[int, ...] = (1, 2), loads: tuple[int, .
         "ours (positional-db)": lambda T: positional_db(T[None], has, {"max_dz": None})[0].double().numpy(),
         "ours float64, N x N": lambda T: fov_overlap(T[:, None], T[None], R, math.pi / 2, None).numpy(),
     }
+    batch = torch.stack([block(b)[0] for b in range(BATCH)])
+    has_batch = torch.ones(BATCH, N, dtype=torch.bool)
+    batched = positional_db(batch, has_batch, {"max_dz": None})
+    assert all(torch.equal(batched[b], positional_db(T[None], has, {"max_dz": None})[0])
+               for b, (T, _, _) in enumerate(cases)), "a block's overlap depends on its batch"
     err = {name: max(float(np.abs(f(T) - ref).max()) for (T, _, _), ref in zip(cases, fine))
            for name, f in ours.items()}
     err["shapely 16"] = max(float(np.abs(shapely_block(xy, yaw, 16) - ref).max())
@@ -86,6 +92,11 @@ def main(blocks: int = 2, threads: tuple[int, ...] = (1, 2), loads: tuple[int, .
                 torch.set_num_threads(n)
                 positional_db(block(99)[0][None], has)  # warm-up
                 t = {name: [] for name in [*ours, "shapely 16"]}
+                for _ in range(5):
+                    start = time.perf_counter()
+                    positional_db(batch, has_batch, {"max_dz": None})
+                    t.setdefault(f"ours (positional-db, batch of {BATCH})", []).append(
+                        (time.perf_counter() - start) / BATCH)
                 for T, xy, yaw in cases:
                     for _ in range(5):
                         for name, f in ours.items():
@@ -97,7 +108,7 @@ def main(blocks: int = 2, threads: tuple[int, ...] = (1, 2), loads: tuple[int, .
                     t["shapely 16"].append(time.perf_counter() - start)
                 ref = np.median(t["shapely 16"])
                 row = ", ".join(f"{name} {1000 * np.median(ts):6.2f} ({ref / np.median(ts):5.1f}x faster)"
-                                for name, ts in t.items() if name in ours)
+                                for name, ts in t.items() if name != "shapely 16")
                 print(f"  {n} threads, {load_label(load):<24} shapely 16 {1000 * ref:6.1f}; {row}")
 
 

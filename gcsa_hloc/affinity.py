@@ -23,9 +23,9 @@ import torch
 from torch import Tensor
 
 from .errors import UnknownNameError, UserError, is_number
-from .geometry import camera_heading, fov_overlap_views
+from .geometry import camera_heading, fov_may_overlap, fov_overlap_views
 from .side_info import DELTA_MAX
-from .threads import single_threaded
+from .threads import single_threaded, spread_batch
 
 AFFINITIES = ("positional-db", "radio", "radio-db", "heading")
 WITH_QUERY = ("radio", "heading")
@@ -85,40 +85,54 @@ def check_conf(conf: dict) -> None:
             raise UserError(f"Affinity option {key!r} must be true or false, not {conf[key]!r}.")
 
 
-@single_threaded()
+# Most candidate pairs (blocks x N x N) per chunk of `positional_db` (bounded temporaries), and
+# per step of its pair filter (temporaries that stay in the CPU cache).
+_BLOCK_PAIRS, _CACHED_PAIRS = 1 << 20, 1 << 15
+
+
 def positional_db(cam_to_world: Tensor, has_pose: Tensor, conf: dict | None = None) -> Tensor:
     """FoV overlap (B, N, N) of cameras (B, N, 4, 4); exact, symmetric, 1 on the diagonal.
 
-    Only pairs i < j that are both posed, at most 2 r apart and within max_dz in height are
-    evaluated (in float64, relative to the batch centre: ~1e-7 from exact), then mirrored: the
-    rest are 0 anyway.
+    Only pairs i < j that are both posed and that `fov_may_overlap` keeps (apexes within 2 r,
+    enclosing circles meeting, within max_dz in height; a float32 filter with margins) are
+    evaluated (in float64, relative to each block's centre: ~1e-7 from exact), then mirrored:
+    the rest are 0 anyway. Chunks of blocks run on the torch threads, each op serially.
     """
     conf = {**DEFAULT_CONF, **(conf or {})}
+    return spread_batch(lambda part: _positional_blocks(cam_to_world[part], has_pose[part], conf),
+                        len(has_pose), has_pose.device, _BLOCK_PAIRS // has_pose.shape[1] ** 2)
+
+
+def _positional_blocks(cam_to_world: Tensor, has_pose: Tensor, conf: dict) -> Tensor:
+    """`positional_db` of a chunk of blocks."""
     B, N = has_pose.shape
     T = cam_to_world.to(torch.float64)
     pos = torch.nan_to_num(T[..., :3, 3])
     pos = pos - pos.mean(1, keepdim=True)
     heading = torch.nan_to_num(camera_heading(T))
-    delta = pos[:, :, None] - pos[:, None]  # (B, N, N, 3)
-    keep = torch.ones(N, N, dtype=torch.bool, device=T.device).triu(1)
-    keep = keep & has_pose[:, :, None] & has_pose[:, None]
-    keep &= (delta[..., :2] ** 2).sum(-1) <= (2 * conf["radius"]) ** 2
-    if conf["max_dz"] is not None:
-        keep &= delta[..., 2].abs() <= conf["max_dz"]
+    geometry = (math.radians(conf["angle_deg"]), conf["max_dz"], conf["early_out_defect"],
+                conf["mirror_defect"])
+    p32, h32 = pos.to(torch.float32), heading.to(torch.float32)  # a filter: float32 is enough
+    keep = torch.empty(B, N, N, dtype=torch.bool, device=T.device)
+    step = max(1, _CACHED_PAIRS // (N * N))  # broadcast temporaries that stay in the CPU cache
+    for b in range(0, B, step):
+        part = slice(b, b + step)
+        keep[part] = fov_may_overlap(p32[part, :, None], h32[part, :, None], p32[part, None],
+                                     h32[part, None], conf["radius"], *geometry)
+    keep &= torch.ones(N, N, dtype=torch.bool, device=T.device).triu(1)
+    keep &= has_pose[:, :, None] & has_pose[:, None]
     flat = torch.nonzero(keep.flatten()).flatten()  # b * N * N + i * N + j
-    out = torch.zeros(B * N * N, dtype=torch.float32, device=T.device)
+    i, j = flat // N, flat // (N * N) * N + flat % N  # rows of the flattened (B * N) cameras
+    out = torch.zeros(B, N, N, dtype=torch.float32, device=T.device)
+    rows = out.view(B * N, N)
     if len(flat):
-        b, ij = flat // (N * N), flat % (N * N)
-        i, j = b * N + ij // N, b * N + ij % N  # rows of the flattened (B * N) cameras
         pos, heading = pos.reshape(B * N, 3), heading.flatten()
-        values = fov_overlap_views(
-            pos[i], heading[i], pos[j], heading[j], conf["radius"],
-            math.radians(conf["angle_deg"]), conf["max_dz"], conf["early_out_defect"],
-            conf["mirror_defect"], torch.float64,
-        ).to(torch.float32)
-        out[flat] = values
-        out[flat + (j - i) * (N - 1)] = values  # (b, j, i): offset (j - i) * N - (j - i)
-    return out.reshape(B, N, N) + torch.diag_embed(has_pose.to(torch.float32))
+        values = fov_overlap_views(pos[i], heading[i], pos[j], heading[j], conf["radius"],
+                                   *geometry, torch.float64).to(torch.float32)
+        rows[i, j % N] = values
+        rows[j, i % N] = values
+    out.diagonal(dim1=1, dim2=2).copy_(has_pose)
+    return out
 
 
 @single_threaded()
@@ -130,27 +144,35 @@ def radio_affinity(
     Distances in float64 (exact 1 for identical descriptors); rows/columns without radio are 0,
     and so is everything for an empty vocabulary (V = 0, a scene without radio). With
     `empty_radio_defect` (the reference) the formula holds everywhere, `has_radio` unused.
+    Chunks of the batch run on the torch threads, each op serially.
     """
-    x = radio.to(torch.float64)
-    if x.shape[-1]:
-        x = x - x.amax(dim=(1, 2), keepdim=True).clamp(min=0)  # smaller norms, less cancellation
-    sq = (x * x).sum(-1)
-    d2 = sq[:, :, None] + sq[:, None, :] - 2 * x @ x.transpose(1, 2)
-    s = 1 - beta * d2.clamp(min=0).sqrt()
-    if empty_radio_defect:
-        return s.to(torch.float32)
-    valid = has_radio[:, :, None] & has_radio[:, None, :]
-    return torch.where(valid, s, 0.0).to(torch.float32)
+    def blocks(part: slice) -> Tensor:
+        x = radio[part].to(torch.float64)
+        if x.shape[-1]:
+            x = x - x.amax(dim=(1, 2), keepdim=True).clamp(min=0)  # smaller norms, less cancellation
+        sq = (x * x).sum(-1)
+        d2 = sq[:, :, None] + sq[:, None, :] - 2 * x @ x.transpose(1, 2)
+        s = 1 - beta * d2.clamp(min=0).sqrt()
+        if empty_radio_defect:
+            return s.to(torch.float32)
+        has = has_radio[part]
+        return torch.where(has[:, :, None] & has[:, None, :], s, 0.0).to(torch.float32)
+
+    return spread_batch(blocks, len(radio), radio.device)
 
 
 @single_threaded()
 def heading_affinity(heading: Tensor, has_heading: Tensor) -> Tensor:
-    """s = 1 - 2 min(|a - b|, 2 pi - |a - b|) / pi (B, n, n); 0 rows/columns where unknown."""
-    h = heading.to(torch.float64)
-    diff = torch.remainder(h[:, :, None] - h[:, None, :], 2 * math.pi)
-    s = 1 - 2 * torch.minimum(diff, 2 * math.pi - diff) / math.pi
-    valid = has_heading[:, :, None] & has_heading[:, None, :]
-    return torch.where(valid, torch.nan_to_num(s), 0.0).to(torch.float32)
+    """s = 1 - 2 min(|a - b|, 2 pi - |a - b|) / pi (B, n, n); 0 rows/columns where unknown.
+    Chunks of the batch run on the torch threads, each op serially."""
+    def blocks(part: slice) -> Tensor:
+        h = heading[part].to(torch.float64)
+        diff = torch.remainder(h[:, :, None] - h[:, None, :], 2 * math.pi)
+        s = 1 - 2 * torch.minimum(diff, 2 * math.pi - diff) / math.pi
+        has = has_heading[part]
+        return torch.where(has[:, :, None] & has[:, None, :], torch.nan_to_num(s), 0.0).to(torch.float32)
+
+    return spread_batch(blocks, len(heading), heading.device)
 
 
 def apply_radio_dropout(radio: Tensor, p: float, generator: torch.Generator | None = None) -> Tensor:

@@ -1,10 +1,20 @@
-"""Torch CPU threads for kernels made of many small element-wise ops."""
+"""Torch CPU threads for kernels made of many small element-wise ops: run each op on the calling
+thread, and spread whole chunks of work over threads instead."""
 from __future__ import annotations
 
 import contextlib
-from typing import Iterator
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from typing import Callable, Iterator, Sequence, TypeVar
 
 import torch
+from torch import Tensor
+
+T = TypeVar("T")
+R = TypeVar("R")
+_scope = threading.local()  # .threads: the torch thread count outside the outermost block
+_pools: dict[int, ThreadPoolExecutor] = {}
+_pools_lock = threading.Lock()
 
 
 @contextlib.contextmanager
@@ -14,14 +24,67 @@ def single_threaded() -> Iterator[None]:
     An element-wise op on a few thousand items takes microseconds; handing it to the intra-op
     thread pool makes it wait for every pool thread, which on a busy machine is a scheduler
     time slice per op. Blocks of many such ops (the FoV overlap, the side affinities) thus run
-    serially, while the matrix products of the network keep the pool. Cheap (~2 us) and nests.
+    serially, while the matrix products of the network keep the pool; `spread` gives such a
+    block the other threads back, one hand-over per chunk. Cheap (~2 us) and nests.
     """
     threads = torch.get_num_threads()
-    if threads == 1:
-        yield
-        return
-    torch.set_num_threads(1)
+    outermost = getattr(_scope, "threads", None) is None
+    if outermost:
+        _scope.threads = threads
     try:
-        yield
+        if threads == 1:
+            yield
+            return
+        torch.set_num_threads(1)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(threads)
     finally:
-        torch.set_num_threads(threads)
+        if outermost:
+            _scope.threads = None
+
+
+def _one_thread_worker() -> None:
+    """Initializer of `spread`'s threads: their torch ops run on themselves (created inside a
+    `single_threaded` block, so the global count is 1 already)."""
+    torch.set_num_threads(1)
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    with _pools_lock:
+        if workers not in _pools:
+            _pools[workers] = ThreadPoolExecutor(workers, "gcsa-chunks", _one_thread_worker)
+        return _pools[workers]
+
+
+def available_threads() -> int:
+    """The torch thread count outside the enclosing `single_threaded` block: how many threads
+    `spread` uses."""
+    threads = getattr(_scope, "threads", None)
+    return threads if threads is not None else torch.get_num_threads()
+
+
+def spread(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
+    """[fn(item) for item in items], the items spread over as many threads as torch had
+    outside the enclosing `single_threaded` block, each running its ops serially: a kernel
+    of many small ops uses every core with one hand-over per item, not one pool barrier per op.
+    torch ops release the GIL, so the threads overlap except for Python's dispatch."""
+    with single_threaded():
+        workers = min(len(items), available_threads())
+        if workers <= 1:
+            return [fn(item) for item in items]
+        return list(_pool(workers).map(fn, items))
+
+
+def spread_batch(fn: Callable[[slice], Tensor], size: int, device: torch.device,
+                 most: int | None = None) -> Tensor:
+    """fn(slice(0, size)) computed as contiguous slices along the batch dimension, one per
+    thread (at most `most` items each), `spread` over the threads and concatenated; on a GPU in
+    one call. For batched kernels whose items are independent."""
+    threads = available_threads() if torch.device(device).type == "cpu" else 1
+    step = max(1, -(-size // threads))
+    step = min(step, most) if most else step
+    if step >= size:
+        return fn(slice(0, size))
+    return torch.cat(spread(fn, [slice(b, b + step) for b in range(0, size, step)]))

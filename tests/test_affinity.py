@@ -225,3 +225,49 @@ def test_batch_affinities_shapes_and_order():
     assert torch.equal(only, rad)
     with pytest.raises(ValueError, match="Unknown affinities"):
         batch_affinities(["gps"], side, index)
+
+
+
+def polygon_sector(c, heading, angle, points: int, r=10.0) -> np.ndarray:
+    t = np.linspace(heading - angle / 2, heading + angle / 2, points)
+    return np.concatenate([[c], np.stack([c[0] + r * np.cos(t), c[1] + r * np.sin(t)], 1)])
+
+
+def clipped_area(subject: np.ndarray, clip: np.ndarray) -> float:
+    """Area of convex `subject` ∩ convex `clip` (both counter-clockwise): Sutherland-Hodgman,
+    each clip edge vectorised over the vertices."""
+    poly = subject
+    for a, b in zip(clip, np.roll(clip, -1, 0)):
+        if len(poly) < 3:
+            return 0.0
+        side = (b[0] - a[0]) * (poly[:, 1] - a[1]) - (b[1] - a[1]) * (poly[:, 0] - a[0])
+        nxt, side_n = np.roll(poly, -1, 0), np.roll(side, -1)
+        crossing = (side >= 0) != (side_n >= 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            hit = poly + (nxt - poly) * (side / (side - side_n))[:, None]
+        both = np.stack([poly, hit], 1).reshape(-1, 2)  # vertex i, then its edge's crossing
+        poly = both[np.stack([side >= 0, crossing], 1).reshape(-1)]
+    x, y = poly[:, 0], poly[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))) if len(poly) > 2 else 0.0
+
+
+def polygon_overlap(ca, ha, cb, hb, angle) -> float:
+    """Sector overlap by polygons of 256 and 512 arc points, Richardson-extrapolated (the
+    polygons' error falls as 1/n^2): ~1e-9 from exact."""
+    area = [clipped_area(polygon_sector(ca, ha, angle, n), polygon_sector(cb, hb, angle, n))
+            for n in (257, 513)]
+    return (4 * area[1] - area[0]) / 3 / (angle / 2 * 100)
+
+
+@pytest.mark.parametrize("angle", [math.pi / 2, 0.5, 2.5])
+def test_matches_fine_polygon_clipping_to_1e6(angle):
+    rng = np.random.default_rng(3)
+    ca = rng.uniform(-2, 2, (40, 2))
+    cb = ca + rng.uniform(-14, 14, (40, 2))
+    cb[:4] = ca[:4] + rng.uniform(-1e-3, 1e-3, (4, 2))
+    ha, hb = rng.uniform(-math.pi, math.pi, (2, 40))
+    got = sector_overlap(torch.tensor(ca), torch.tensor(ha), torch.tensor(cb), torch.tensor(hb),
+                         10.0, angle).numpy()
+    ref = np.array([polygon_overlap(ca[i], ha[i], cb[i], hb[i], angle) for i in range(40)])
+    assert (ref > 0.05).sum() >= 5  # real overlaps among the random pairs
+    assert np.abs(got - ref).max() < 1e-6

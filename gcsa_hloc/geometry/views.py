@@ -11,7 +11,7 @@ import math
 import torch
 from torch import Tensor
 
-from ..threads import single_threaded
+from ..threads import single_threaded, spread
 
 
 def camera_heading(cam_to_world: Tensor) -> Tensor:
@@ -23,11 +23,12 @@ def camera_heading(cam_to_world: Tensor) -> Tensor:
     return torch.atan2(T[..., 1, 2], T[..., 0, 2])
 
 
-# Pairs per chunk in `sector_overlap`: bounded temporaries (a few MB) whatever the number of pairs.
-_PAIR_CHUNK = 32768
-# Signs of the 9 arc segments of `_arc_segments`: the allowed arc, minus the 4 copies of the
-# two forbidden arcs, plus their 4 pairwise intersections (inclusion-exclusion).
-_ARC_SIGNS = (1.0, -1.0, -1.0, -1.0, -1.0, 1.0, 1.0, 1.0, 1.0)
+# Pairs per chunk of `sector_overlap`: bounded temporaries (a few MB) whatever the number of
+# pairs; chunks are spread over threads down to _MIN_CHUNK pairs.
+_PAIR_CHUNK, _MIN_CHUNK = 16384, 4096
+# Signs of the ends (hi, lo) of the 4 arc pieces of `_arc_pieces`: the allowed arc, minus the
+# two cut arcs, plus their intersection (inclusion-exclusion).
+_END_SIGNS = (1.0, -1.0, -1.0, -1.0, 1.0, 1.0, 1.0, -1.0)
 
 
 def _wrap(angle: Tensor) -> Tensor:
@@ -35,29 +36,47 @@ def _wrap(angle: Tensor) -> Tensor:
     return angle - 2 * math.pi * torch.round(angle / (2 * math.pi))
 
 
-def _arc_segments(h: float, allowed_c: Tensor, allowed_half: Tensor, forbid_c: Tensor,
-                  forbid_half: Tensor) -> tuple[Tensor, Tensor]:
-    """Clamped segments (lo, hi) (..., 9, P) of {t in [-h, h] : |t - allowed_c| <= allowed_half}
-    (..., P) minus the open arcs |t - c| < half of `forbid_c`, `forbid_half` (..., 2, P) (angles
-    modulo 2 pi, h < pi/2); weighted by `_ARC_SIGNS` they integrate over that set.
+def _pairwise(x: Tensor, op) -> Tensor:
+    """`op` of the two entries of dimension -2 (size 2): faster than a reduction over it."""
+    return op(x[..., 0, :], x[..., 1, :])
 
-    Centres are wrapped to [-pi, pi]; with allowed_half <= pi/2 only the unshifted allowed arc
-    meets [-h, h], and of a forbidden arc (half <= pi) only the unshifted copy and the one
-    shifted towards 0 by 2 pi do. The forbidden arcs are removed by inclusion-exclusion over
-    these copies. An empty segment has lo == hi (no boolean ops; clamping keeps trig away from
-    sentinels). Pairs are the last, contiguous dimension: few ops, each vectorised over pairs.
+
+def _arc_pieces(h: float, allowed_c: Tensor, allowed_half: Tensor, forbid_c: Tensor,
+                forbid_half: Tensor) -> list[Tensor]:
+    """Ends [hi, lo, cut hi, cut lo, both hi, both lo] of the pieces of {t in [-h, h] :
+    |t - allowed_c| <= allowed_half} (..., P) minus the open arcs |t - c| < half of `forbid_c`,
+    `forbid_half` (..., 2, P) (angles modulo 2 pi, h < pi/2, allowed_half <= pi/2): the allowed
+    interval I, the two arcs cut out of it (..., 2, P) and their intersection; weighted by
+    `_END_SIGNS` they integrate over the set.
+
+    I (centre wrapped to [-pi, pi]) is narrower than pi, so of each arc (half-width <= pi/2)
+    only the copy nearest I's middle can meet it. A forbidden arc wider than pi is replaced by
+    its complement, an arc narrower than pi that I is intersected with; the others are cut out
+    of I by inclusion-exclusion: I - C1 - C2 + C1 ∩ C2. An empty piece has lo == hi (no boolean
+    indexing, no branches). Pairs are the last, contiguous dimension.
     """
-    lo, hi = allowed_c - allowed_half, allowed_c + allowed_half
-    shifted = forbid_c - torch.copysign(torch.full_like(forbid_c, 2 * math.pi), forbid_c)
-    copies = torch.stack([forbid_c, shifted], -2)  # (..., 2 arcs, 2 copies, P)
-    f_lo = torch.maximum(lo[..., None, None, :], copies - forbid_half[..., None, :])
-    f_hi = torch.minimum(hi[..., None, None, :], copies + forbid_half[..., None, :])
-    both_lo = torch.maximum(f_lo[..., 0, :, None, :], f_lo[..., 1, None, :, :])  # (..., 2, 2, P)
-    both_hi = torch.minimum(f_hi[..., 0, :, None, :], f_hi[..., 1, None, :, :])
-    seg_lo = torch.cat([lo[..., None, :], f_lo.flatten(-3, -2), both_lo.flatten(-3, -2)], -2)
-    seg_hi = torch.cat([hi[..., None, :], f_hi.flatten(-3, -2), both_hi.flatten(-3, -2)], -2)
-    seg_lo = seg_lo.clamp(-h, h)
-    return seg_lo, torch.maximum(seg_hi.clamp(-h, h), seg_lo)
+    lo = (allowed_c - allowed_half).clamp(min=-h)
+    hi = torch.maximum((allowed_c + allowed_half).clamp(max=h), lo)
+    mid = (0.5 * (lo + hi))[..., None, :]
+    near = mid + _wrap(forbid_c - mid)  # nearest copy of each forbidden centre
+    wide = forbid_half > math.pi / 2
+    kept_c = near - torch.copysign(torch.full_like(near, math.pi), near - mid)  # complement
+    kept_half = (math.pi - forbid_half).masked_fill_(~wide, 2 * math.pi)  # 2 pi: no constraint
+    lo = torch.maximum(lo, _pairwise(kept_c - kept_half, torch.maximum))
+    hi = torch.maximum(torch.minimum(hi, _pairwise(kept_c + kept_half, torch.minimum)), lo)
+    cut_half = forbid_half.masked_fill(wide, -math.pi)  # negative: an empty cut
+    cut_lo = torch.maximum(lo[..., None, :], near - cut_half)
+    cut_hi = torch.maximum(torch.minimum(hi[..., None, :], near + cut_half), cut_lo)
+    both_lo = _pairwise(cut_lo, torch.maximum)
+    both_hi = torch.maximum(_pairwise(cut_hi, torch.minimum), both_lo)
+    return [hi, lo, cut_hi, cut_lo, both_hi, both_lo]
+
+
+def _signed_lengths(ends: list[Tensor]) -> Tensor:
+    """Measure (..., P) of the set whose pieces `_arc_pieces` gives."""
+    hi, lo, cut_hi, cut_lo, both_hi, both_lo = ends
+    cut = cut_hi - cut_lo
+    return (hi - lo) - cut[..., 0, :] - cut[..., 1, :] + (both_hi - both_lo)
 
 
 def _overlap_in_frame_of_a(
@@ -67,13 +86,15 @@ def _overlap_in_frame_of_a(
     in the frame of a (apex at the origin, heading +x); 1-D tensors.
 
     Green's theorem, area = 1/2 oint x dy - y dx: a's arc inside b contributes r^2/2 dt; b's arc
-    inside a (parameter t = theta - gamma) r^2/2 dt + r/2 d(wx sin(theta) - wy cos(theta)); b's
-    edges inside a (w + s e, s in [t0, t1]) (w x e) (t1 - t0) / 2. a's edges contribute nothing.
+    inside a (parameter t = theta - gamma) r^2/2 dt + r/2 d(wx sin(theta) - wy cos(theta)), that
+    is r |w| / 2 d sin(theta - omega); b's edges inside a (w + s e, s in [t0, t1])
+    (w x e) (t1 - t0) / 2. a's edges contribute nothing.
     """
     kw = dict(dtype=wx.dtype, device=wx.device)
     d2 = wx * wx + wy * wy
+    d = d2.sqrt()
     omega = torch.atan2(wy, wx)
-    kappa = torch.acos((d2.sqrt() / (2 * r)).clamp(max=1.0))
+    kappa = torch.acos((d / (2 * r)).clamp(max=1.0))
     ch, sh = math.cos(h), math.sin(h)
     # a's edge lines n_a . x = 0 (outward normals at angles psi_a), one per row; b's lines
     # n_b . x = n_b . w (n_a rotated by gamma).
@@ -84,15 +105,15 @@ def _overlap_in_frame_of_a(
 
     # Row 0, a's arc inside b: |phi - omega| <= kappa (b's disk), cos(phi - psi_b) <= c_b / r.
     # Row 1, b's arc inside a: |t - (omega + pi - gamma)| <= kappa, cos(t + gamma - psi_a) <= -c_a / r.
-    seg_lo, seg_hi = _arc_segments(
+    ends = _arc_pieces(
         h, torch.stack([omega, _wrap(omega + math.pi - gamma)]), kappa,
         torch.stack([_wrap(gamma + psi_a), _wrap(psi_a - gamma)]),
         torch.acos((torch.stack([c_b, -c_a]) / r).clamp(-1.0, 1.0)))
-    signs = torch.tensor(_ARC_SIGNS, **kw)[:, None]
-    area = (r * r / 2) * ((seg_hi - seg_lo) * signs).sum((0, 1))
-    theta = torch.cat([seg_hi[1], seg_lo[1]]) + gamma  # b's arc ends, back to angles (18, P)
-    trig = wx * torch.sin(theta) - wy * torch.cos(theta)
-    area = area + (r / 2) * ((trig[:9] - trig[9:]) * signs).sum(0)
+    lengths = _signed_lengths(ends)  # (2 rows, P)
+    area = (r * r / 2) * (lengths[0] + lengths[1])
+    b_ends = torch.cat([e[1].reshape(-1, len(wx)) for e in ends])  # b's arc ends (8, P)
+    sines = torch.tensor(_END_SIGNS, **kw) @ torch.sin(b_ends + (gamma - omega))
+    area = area + (r / 2) * d * sines
 
     # b's edges inside a: w + t e, t in [0, r], clipped by a's disk and a's two half-planes;
     # e at gamma - h (row 0) is traversed outward (+), e at gamma + h (row 1) inward (-).
@@ -103,20 +124,34 @@ def _overlap_in_frame_of_a(
     t0, t1 = (-we - root).clamp(min=0), (root - we).clamp(max=r)
     ne = ex[:, None] * na_x + ey[:, None] * na_y  # (edge, line, P)
     bound = -c_a / ne
-    t1 = torch.minimum(t1, torch.where(ne > 0, bound, math.inf).amin(1))
-    t0 = torch.maximum(t0, torch.where(ne < 0, bound, -math.inf).amax(1))
-    outside = ((ne == 0) & (c_a > 0)).any(1)  # parallel to one of a's lines, beyond it
-    length = torch.where(outside, 0.0, (t1 - t0).clamp(min=0))
+    t1 = torch.minimum(t1, _pairwise(bound.masked_fill(ne <= 0, math.inf), torch.minimum))
+    t0 = torch.maximum(t0, _pairwise(bound.masked_fill(ne >= 0, -math.inf), torch.maximum))
+    outside = _pairwise((ne == 0) & (c_a > 0), torch.logical_or)  # parallel to a's line, beyond
+    length = (t1 - t0).clamp(min=0).masked_fill_(outside, 0.0)
     cross = (wx * ey - wy * ex) * length
     area = area + (cross[0] - cross[1]) / 2
     return (area / (h * r * r)).clamp(0.0, 1.0)
 
 
+def _enclosing_circle(radius: float, angle: float) -> tuple[float, float]:
+    """(Distance from the apex along the heading, radius) of the smallest circle holding a
+    sector of `radius` and opening `angle` (< pi): the circumcircle of apex and arc ends up to
+    90 degrees, the circle on the chord beyond."""
+    h = angle / 2
+    if h <= math.pi / 4:
+        return radius / (2 * math.cos(h)), radius / (2 * math.cos(h))
+    return radius * math.cos(h), radius * math.sin(h)
+
+
 def _separated(wx: Tensor, wy: Tensor, cg: Tensor, sg: Tensor, r: float, h: float) -> Tensor:
     """Cheap sufficient test that sectors a (frame origin, heading +x) and b (apex w, heading
-    gamma) are disjoint: farther than 2 r apart, or one lies beyond an edge line of the other."""
+    gamma) are disjoint: farther than 2 r apart, enclosing circles apart, or one lies beyond an
+    edge line of the other."""
     kw = dict(dtype=wx.dtype, device=wx.device)
     ch, sh = math.cos(h), math.sin(h)
+    offset, rc = _enclosing_circle(r, 2 * h)
+    cx, cy = wx + offset * (cg - 1), wy + offset * sg  # b's circle centre minus a's
+    apart = (wx * wx + wy * wy > 4 * r * r) | (cx * cx + cy * cy > 4 * rc * rc)
     n_x, n_y = torch.tensor([[-sh], [-sh]], **kw), torch.tensor([[ch], [-ch]], **kw)  # n . x = 0
     # b beyond a's line: n . w + r min over b's arc of n . u (its ends, or -1 where the arc
     # holds -n) > 0; a beyond b's line likewise with b's normals (n rotated by gamma).
@@ -128,7 +163,25 @@ def _separated(wx: Tensor, wy: Tensor, cg: Tensor, sg: Tensor, r: float, h: floa
     ends = torch.minimum(b_x * ch + b_y * sh, b_x * ch - b_y * sh)
     reach = torch.where(-b_x >= ch, -1.0, ends).clamp(max=0)
     beyond_b = -(b_x * wx + b_y * wy) + r * reach > 0
-    return (wx * wx + wy * wy > 4 * r * r) | (beyond_a | beyond_b).any(0)
+    return apart | (beyond_a | beyond_b).any(0)
+
+def _overlap_of_pairs(wx: Tensor, wy: Tensor, gamma: Tensor, r: float, h: float) -> Tensor:
+    """`_overlap_in_frame_of_a` of 1-D pairs in chunks spread over the threads
+    (`gcsa_hloc.threads.spread`), skipping those `_separated` proves disjoint (0)."""
+    def chunk(part: slice) -> Tensor:
+        x, y, g = wx[part], wy[part], gamma[part]
+        cg, sg = torch.cos(g), torch.sin(g)
+        out = torch.zeros_like(x)
+        todo = torch.nonzero(~_separated(x, y, cg, sg, r, h)).flatten()
+        if len(todo):
+            out[todo] = _overlap_in_frame_of_a(x[todo], y[todo], g[todo], cg[todo], sg[todo], r, h)
+        return out
+
+    n = len(wx)
+    if n == 0:
+        return torch.zeros_like(wx)
+    size = min(_PAIR_CHUNK, max(_MIN_CHUNK, -(-n // 2)))  # >= 2 chunks for 2 threads
+    return torch.cat(spread(chunk, [slice(c0, c0 + size) for c0 in range(0, n, size)]))
 
 
 @single_threaded()  # many small element-wise ops: gcsa_hloc.threads
@@ -144,9 +197,10 @@ def sector_overlap(
     the origin, heading +x): a's straight edges then contribute nothing, a's arc inside b and
     b's arc inside a are unions of arcs (intersections of angle intervals), and b's edges
     inside a are single segments (a is convex). Arcs that coincide (same apex) are counted
-    once: the disk tests then select a's arc or b's arc, never both. Pairs that a cheap
-    separating-line test proves disjoint are skipped (no distance early-out: sectors overlap up
-    to 2 * radius apart). Computed in `dtype` (float32 agrees with float64 to ~1e-5).
+    once: the disk tests then select a's arc or b's arc, never both. Pairs that cheap tests
+    (enclosing circles, separating lines) prove disjoint are skipped (no distance early-out:
+    sectors overlap up to 2 * radius apart). Computed in `dtype` (float32 agrees with float64
+    to ~1e-5).
     """
     if not 0 < angle < math.pi:
         raise ValueError(f"The sector angle must be in (0, pi), got {angle}.")
@@ -154,23 +208,43 @@ def sector_overlap(
     cb = torch.as_tensor(center_b, dtype=dtype, device=ca.device)
     ha = torch.as_tensor(heading_a, dtype=dtype, device=ca.device)
     hb = torch.as_tensor(heading_b, dtype=dtype, device=ca.device)
-    r, h = float(radius), angle / 2
     dx, dy = cb[..., 0] - ca[..., 0], cb[..., 1] - ca[..., 1]
     cos_a, sin_a = torch.cos(ha), torch.sin(ha)
     wx, wy = cos_a * dx + sin_a * dy, cos_a * dy - sin_a * dx  # apex of b in a's frame
     wx, wy, gamma = torch.broadcast_tensors(wx, wy, _wrap(hb - ha))  # gamma: b's heading
-    shape = wx.shape
-    wx, wy, gamma = wx.flatten(), wy.flatten(), gamma.flatten()
-    out = torch.zeros_like(wx)
-    for c0 in range(0, len(out), _PAIR_CHUNK):
-        part = slice(c0, c0 + _PAIR_CHUNK)
-        x, y, g = wx[part], wy[part], gamma[part]
-        cg, sg = torch.cos(g), torch.sin(g)
-        todo = torch.nonzero(~_separated(x, y, cg, sg, r, h)).flatten()
-        if len(todo):
-            out[c0 + todo] = _overlap_in_frame_of_a(x[todo], y[todo], g[todo], cg[todo],
-                                                    sg[todo], r, h)
-    return out.reshape(shape)
+    out = _overlap_of_pairs(wx.flatten(), wy.flatten(), gamma.flatten(), float(radius), angle / 2)
+    return out.reshape(wx.shape)
+
+
+def _effective_headings(heading: Tensor, mirror_defect: bool) -> Tensor:
+    """The headings the sectors are built along: mirrored about y = x by the reference's
+    heading mix-up (`mirror_defect`)."""
+    heading = torch.as_tensor(heading)
+    return math.pi / 2 - heading if mirror_defect else heading
+
+
+def fov_may_overlap(
+    position_a: Tensor, heading_a: Tensor, position_b: Tensor, heading_b: Tensor,
+    radius: float = 10.0, angle: float = math.pi / 2, max_dz: float | None = 3.0,
+    early_out_defect: bool = False, mirror_defect: bool = False,
+) -> Tensor:
+    """Which pairs `fov_overlap_views` (same arguments) may give a non-zero overlap: a cheap,
+    conservative filter (apexes within 2 r, enclosing circles meeting, the height cut), to
+    evaluate only those. In the inputs' dtype, with margins (1e-4 of the squared distances)
+    that keep float32 conservative for coordinates up to ~1 km from the origin."""
+    pa, pb = torch.as_tensor(position_a), torch.as_tensor(position_b)
+    ha = _effective_headings(heading_a, mirror_defect)
+    hb = _effective_headings(heading_b, mirror_defect)
+    offset, rc = _enclosing_circle(radius, angle)
+    dx, dy = pb[..., 0] - pa[..., 0], pb[..., 1] - pa[..., 1]
+    reach = radius if early_out_defect else 2 * radius
+    near = dx * dx + dy * dy <= reach * reach * (1 + 1e-4)
+    cx = dx + offset * (torch.cos(hb) - torch.cos(ha))
+    cy = dy + offset * (torch.sin(hb) - torch.sin(ha))
+    near &= cx * cx + cy * cy <= 4 * rc * rc * (1 + 1e-4)
+    if max_dz is not None:
+        near &= (pa[..., 2] - pb[..., 2]).abs() <= max_dz * (1 + 1e-4)
+    return near
 
 
 @single_threaded()  # many small element-wise ops: gcsa_hloc.threads
@@ -191,9 +265,8 @@ def fov_overlap_views(
     directions about y = x.
     """
     pa, pb = torch.as_tensor(position_a), torch.as_tensor(position_b)
-    ha, hb = torch.as_tensor(heading_a), torch.as_tensor(heading_b)
-    if mirror_defect:
-        ha, hb = math.pi / 2 - ha, math.pi / 2 - hb
+    ha = _effective_headings(heading_a, mirror_defect)
+    hb = _effective_headings(heading_b, mirror_defect)
     overlap = sector_overlap(pa[..., :2], ha, pb[..., :2], hb, radius, angle, dtype)
     if max_dz is not None:
         overlap = torch.where((pa[..., 2] - pb[..., 2]).abs() > max_dz, 0.0, overlap)

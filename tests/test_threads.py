@@ -1,0 +1,119 @@
+"""Coarse CPU parallelism of the small-op kernels: single_threaded scopes, spread over threads,
+batch slices; and that the affinities give the same numbers at any thread count."""
+import math
+import threading
+
+import torch
+
+from gcsa_hloc.affinity import heading_affinity, positional_db, radio_affinity
+from gcsa_hloc.geometry import fov_may_overlap, fov_overlap_views, sector_overlap
+from gcsa_hloc.threads import available_threads, single_threaded, spread, spread_batch
+
+
+def with_threads(n: int):
+    class Scope:
+        def __enter__(self):
+            self.before = torch.get_num_threads()
+            torch.set_num_threads(n)
+
+        def __exit__(self, *exc):
+            torch.set_num_threads(self.before)
+    return Scope()
+
+
+def test_single_threaded_nests_restores_and_remembers_the_outer_count():
+    with with_threads(2):
+        with single_threaded():
+            assert torch.get_num_threads() == 1 and available_threads() == 2
+            with single_threaded():
+                assert torch.get_num_threads() == 1 and available_threads() == 2
+            assert available_threads() == 2
+        assert torch.get_num_threads() == 2 and available_threads() == 2
+
+
+def test_spread_uses_other_threads_whose_ops_are_single_threaded():
+    seen = {}
+
+    def work(i):
+        seen[i] = (threading.get_ident(), torch.get_num_threads())
+        return torch.full((3,), float(i)) * 2
+
+    with with_threads(2):
+        out = spread(work, list(range(6)))
+    assert [float(o[0]) for o in out] == [2.0 * i for i in range(6)]  # order kept
+    assert all(n == 1 for _, n in seen.values())
+    assert threading.get_ident() not in {t for t, _ in seen.values()}  # ran on the pool
+    with with_threads(1):
+        seen.clear()
+        spread(work, list(range(3)))
+    assert {t for t, _ in seen.values()} == {threading.get_ident()}  # one thread: inline
+
+
+def test_spread_batch_slices_cover_the_batch_once():
+    calls = []
+
+    def fn(part):
+        calls.append((part.start, part.stop))
+        return torch.arange(10)[part]
+
+    with with_threads(2):
+        out = spread_batch(fn, 10, torch.device("cpu"), most=3)
+    assert torch.equal(out, torch.arange(10))
+    assert sorted(calls) == [(0, 3), (3, 6), (6, 9), (9, 12)]
+    calls.clear()
+    assert torch.equal(spread_batch(fn, 10, torch.device("cpu")), torch.arange(10))
+
+
+def random_cameras(B: int, N: int, seed: int, spread_m: float = 25.0):
+    g = torch.Generator().manual_seed(seed)
+    yaw = torch.rand(B, N, generator=g, dtype=torch.float64) * 2 * math.pi
+    f = torch.stack([yaw.cos(), yaw.sin(), torch.zeros_like(yaw)], -1)
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand_as(f)
+    x = torch.linalg.cross(f, up)
+    T = torch.eye(4, dtype=torch.float64).repeat(B, N, 1, 1)
+    T[..., :3, 0], T[..., :3, 1], T[..., :3, 2] = x, torch.linalg.cross(f, x), f
+    T[..., :2, 3] = torch.rand(B, N, 2, generator=g, dtype=torch.float64) * spread_m
+    T[..., 2, 3] = 1.5 + 4.0 * torch.randint(0, 2, (B, N), generator=g)
+    return T
+
+
+def test_affinities_do_not_depend_on_the_thread_count_or_the_batch_split():
+    T = random_cameras(9, 40, 0)
+    has = torch.rand(9, 40, generator=torch.Generator().manual_seed(1)) > 0.1
+    radio = torch.rand(9, 41, 30, generator=torch.Generator().manual_seed(2)) * 80
+    has_radio = torch.ones(9, 41, dtype=torch.bool)
+    heading = torch.rand(9, 41, generator=torch.Generator().manual_seed(3)) * 6
+    results = {}
+    for n in (1, 2):
+        with with_threads(n):
+            results[n] = (positional_db(T, has), radio_affinity(radio, has_radio),
+                          heading_affinity(heading, has_radio))
+    for a, b in zip(*results.values()):
+        assert torch.equal(a, b)
+    one_by_one = torch.cat([positional_db(T[b:b + 1], has[b:b + 1]) for b in range(9)])
+    assert torch.equal(results[2][0], one_by_one)
+
+
+def test_pair_filter_is_conservative_and_prunes():
+    T = random_cameras(1, 300, 4, spread_m=40.0)[0]
+    pos, yaw = T[:, :3, 3], torch.atan2(T[:, 1, 2], T[:, 0, 2])
+    exact = fov_overlap_views(pos[:, None], yaw[:, None], pos[None], yaw[None])
+    may = fov_may_overlap(pos[:, None], yaw[:, None], pos[None], yaw[None])
+    assert not (exact > 0)[~may].any()  # never drops an overlapping pair
+    assert may.float().mean() < 0.8 * (torch.cdist(pos[:, :2], pos[:, :2]) <= 20).float().mean()
+    for angle in (0.4, 2.6):  # narrow and wide sectors: their own enclosing circles
+        exact = fov_overlap_views(pos[:, None], yaw[:, None], pos[None], yaw[None], angle=angle)
+        may = fov_may_overlap(pos[:, None], yaw[:, None], pos[None], yaw[None], angle=angle)
+        assert not (exact > 0)[~may].any()
+
+
+def test_sector_overlap_same_at_one_and_two_threads_over_many_chunks():
+    g = torch.Generator().manual_seed(5)
+    ca = torch.rand(70000, 2, generator=g, dtype=torch.float64) * 30
+    cb = torch.rand(70000, 2, generator=g, dtype=torch.float64) * 30
+    ha, hb = torch.rand(2, 70000, generator=g, dtype=torch.float64) * 6
+    with with_threads(1):
+        one = sector_overlap(ca, ha, cb, hb, 10.0)
+    with with_threads(2):
+        two = sector_overlap(ca, ha, cb, hb, 10.0)
+    assert torch.equal(one, two) and (one > 0).sum() > 1000
