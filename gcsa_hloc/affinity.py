@@ -90,6 +90,7 @@ def check_conf(conf: dict) -> None:
 _BLOCK_PAIRS, _CACHED_PAIRS = 1 << 20, 1 << 15
 
 
+@single_threaded()
 def positional_db(cam_to_world: Tensor, has_pose: Tensor, conf: dict | None = None) -> Tensor:
     """FoV overlap (B, N, N) of cameras (B, N, 4, 4); exact, symmetric, 1 on the diagonal.
 

@@ -80,11 +80,13 @@ def spread(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
 def spread_batch(fn: Callable[[slice], Tensor], size: int, device: torch.device,
                  most: int | None = None) -> Tensor:
     """fn(slice(0, size)) computed as contiguous slices along the batch dimension, one per
-    thread (at most `most` items each), `spread` over the threads and concatenated; on a GPU in
-    one call. For batched kernels whose items are independent."""
-    threads = available_threads() if torch.device(device).type == "cpu" else 1
-    step = max(1, -(-size // threads))
-    step = min(step, most) if most else step
-    if step >= size:
-        return fn(slice(0, size))
-    return torch.cat(spread(fn, [slice(b, b + step) for b in range(0, size, step)]))
+    thread (at most `most` items each), `spread` over the threads and concatenated; on a GPU, or
+    where one slice is all, in one call on this thread (its ops serially). For batched kernels
+    whose items are independent."""
+    with single_threaded():
+        threads = available_threads() if torch.device(device).type == "cpu" else 1
+        step = max(1, -(-size // threads))
+        step = min(step, most) if most else step
+        if step >= size:
+            return fn(slice(0, size))
+        return torch.cat(spread(fn, [slice(b, b + step) for b in range(0, size, step)]))

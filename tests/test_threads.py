@@ -117,3 +117,23 @@ def test_sector_overlap_same_at_one_and_two_threads_over_many_chunks():
     with with_threads(2):
         two = sector_overlap(ca, ha, cb, hb, 10.0)
     assert torch.equal(one, two) and (one > 0).sum() > 1000
+
+
+def test_positional_kernel_ops_run_single_threaded_whatever_the_batch(monkeypatch):
+    import gcsa_hloc.affinity as affinity
+    from gcsa_hloc.geometry import views
+
+    seen = []
+    for module, name in [(affinity, "fov_may_overlap"), (views, "_overlap_in_frame_of_a")]:
+        original = getattr(module, name)
+
+        def spy(*args, _f=original, **kwargs):
+            seen.append(torch.get_num_threads())
+            return _f(*args, **kwargs)
+        monkeypatch.setattr(module, name, spy)
+    T = random_cameras(4, 30, 6, spread_m=10.0)
+    with with_threads(2):
+        for B in (1, 4):
+            positional_db(T[:B], torch.ones(B, 30, dtype=torch.bool))
+        assert torch.get_num_threads() == 2
+    assert len(seen) >= 4 and set(seen) == {1}
