@@ -204,3 +204,19 @@ def test_matches_flat_follow_pair_orientation_and_min_score(tmp_path):
     assert owner.tolist() == [0] and idx0.tolist() == [0]
     assert all(len(x) == 0 for x in io.read_matches_flat(path, []))
     assert io.unique_pairs([("a", "b"), ("b", "a"), ("a", "c")]) == [("a", "b"), ("a", "c")]
+
+
+def test_matches_flat_read_legacy_keys_and_name_a_missing_pair(tmp_path):
+    path = tmp_path / "matches.h5"
+    with h5py.File(path, "w") as fd:
+        for key, m in ((io.names_to_pair("q/a.jpg", "db/b.jpg"), [1, -1]),
+                       (io.names_to_pair_old("q/a.jpg", "db/c.jpg"), [-1, 0]),
+                       (io.names_to_pair("db/d.jpg", "q/a.jpg"), [0, 1])):
+            fd[f"{key}/matches0"] = np.array(m, np.int16)
+            fd[f"{key}/matching_scores0"] = np.array([0.5, 0.5], np.float16)
+    pairs = [("q/a.jpg", "db/b.jpg"), ("q/a.jpg", "db/c.jpg"), ("q/a.jpg", "db/d.jpg")]
+    owner, idx0, idx1, _ = io.read_matches_flat(path, pairs)
+    assert owner.tolist() == [0, 1, 2, 2]
+    assert idx0.tolist() == [0, 1, 0, 1] and idx1.tolist() == [1, 0, 0, 1]  # d's stored reversed
+    with pytest.raises(KeyError, match=r"Pair \(q/a.jpg, db/e.jpg\) is not in the matches file"):
+        io.read_matches_flat(path, [*pairs, ("q/a.jpg", "db/e.jpg")])

@@ -37,19 +37,37 @@ def find_pair(hfile: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
         f"Pair ({name0}, {name1}) is not in the matches file {hfile.filename}.")
 
 
-def read_matches(h5: Path | str | h5py.File, name0: str, name1: str
+def _pair_group(fd: h5py.File, name0: str, name1: str, groups: dict | None = None
+                ) -> tuple[h5py.Group, bool]:
+    """The group of pair (name0, name1) in an open matches file and whether it is stored
+    reversed. `groups` caches the first-level groups of hloc's keys (one per first image), so
+    that reading many pairs of few queries walks the file once per query, not per pair."""
+    if groups is not None:
+        for first, second, reverse in ((name0, name1, False), (name1, name0, True)):
+            key = first.replace("/", "-")
+            if key not in groups:
+                group = fd.get(key)
+                groups[key] = group if isinstance(group, h5py.Group) else None
+            pair = None if groups[key] is None else groups[key].get(second.replace("/", "-"))
+            if isinstance(pair, h5py.Group):
+                return pair, reverse
+    key, reverse = find_pair(fd, name0, name1)  # legacy keys, and the error naming the pair
+    return fd[key], reverse
+
+
+def read_matches(h5: Path | str | h5py.File, name0: str, name1: str, groups: dict | None = None
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Matches (K, 2) int64 [idx0, idx1] and their scores (K,), as hloc's get_matches.
 
-    `h5` may be an open file, so that reading many pairs opens it once."""
+    `h5` may be an open file, so that reading many pairs opens it once (with a `groups` dict
+    kept across the calls, see `_pair_group`)."""
     with opened_h5(h5) as fd:
-        key, reverse = find_pair(fd, name0, name1)
-        group = fd[key]
+        group, reverse = _pair_group(fd, name0, name1, groups)
         dsets = [group.get(k) for k in ("matches0", "matching_scores0")]
         if not all(isinstance(d, h5py.Dataset) for d in dsets):
             raise FormatError(f"Pair ({name0}, {name1}) in {fd.filename} lacks the "
                               "'matches0' / 'matching_scores0' datasets.")
-        matches, scores = (d.__array__() for d in dsets)
+        matches, scores = (d[()] for d in dsets)
     idx = np.where(matches != -1)[0]
     matches = np.stack([idx, matches[idx]], -1).astype(np.int64)
     if reverse:
@@ -66,9 +84,10 @@ def read_matches_flat(matches: Path, pairs: Sequence[tuple[str, str]], min_score
     missing.
     """
     owner, idx0, idx1, scores = [], [], [], []
+    groups: dict = {}
     with opened_h5(matches) as fd:
         for i, (a, b) in enumerate(pairs):
-            m, s = read_matches(fd, a, b)
+            m, s = read_matches(fd, a, b, groups)
             if min_score is not None:
                 m, s = m[s >= min_score], s[s >= min_score]
             owner.append(np.full(len(m), i, np.int64))
