@@ -24,8 +24,8 @@ def camera_heading(cam_to_world: Tensor) -> Tensor:
 
 
 # Pairs per chunk of `sector_overlap`: bounded temporaries (a few MB) whatever the number of
-# pairs; chunks are spread over threads down to _MIN_CHUNK pairs.
-_PAIR_CHUNK, _MIN_CHUNK = 16384, 4096
+# pairs, and large enough that spreading chunks over threads pays (smaller ones lose to the GIL).
+_PAIR_CHUNK = 16384
 # Signs of the ends (hi, lo) of the 4 arc pieces of `_arc_pieces`: the allowed arc, minus the
 # two cut arcs, plus their intersection (inclusion-exclusion).
 _END_SIGNS = (1.0, -1.0, -1.0, -1.0, 1.0, 1.0, 1.0, -1.0)
@@ -177,11 +177,10 @@ def _overlap_of_pairs(wx: Tensor, wy: Tensor, gamma: Tensor, r: float, h: float)
             out[todo] = _overlap_in_frame_of_a(x[todo], y[todo], g[todo], cg[todo], sg[todo], r, h)
         return out
 
-    n = len(wx)
-    if n == 0:
+    if len(wx) == 0:
         return torch.zeros_like(wx)
-    size = min(_PAIR_CHUNK, max(_MIN_CHUNK, -(-n // 2)))  # >= 2 chunks for 2 threads
-    return torch.cat(spread(chunk, [slice(c0, c0 + size) for c0 in range(0, n, size)]))
+    return torch.cat(spread(chunk, [slice(c0, c0 + _PAIR_CHUNK)
+                                    for c0 in range(0, len(wx), _PAIR_CHUNK)]))
 
 
 @single_threaded()  # many small element-wise ops: gcsa_hloc.threads
