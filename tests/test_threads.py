@@ -137,3 +137,21 @@ def test_positional_kernel_ops_run_single_threaded_whatever_the_batch(monkeypatc
             positional_db(T[:B], torch.ones(B, 30, dtype=torch.bool))
         assert torch.get_num_threads() == 2
     assert len(seen) >= 4 and set(seen) == {1}
+
+
+def test_spread_works_in_a_forked_child():
+    import multiprocessing
+
+    def work(i):
+        return torch.full((2,), float(i))
+
+    with with_threads(2):
+        spread(work, [0, 1])  # the parent's pool exists
+    ctx = multiprocessing.get_context("fork")
+    with ctx.Pool(1) as pool:
+        assert pool.apply(_spread_in_child, ()) == [0.0, 2.0, 4.0]
+
+
+def _spread_in_child():
+    with with_threads(2):
+        return [float(t[0]) for t in spread(lambda i: torch.full((1,), 2.0 * i), [0, 1, 2])]
