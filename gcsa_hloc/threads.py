@@ -3,6 +3,7 @@ thread, and spread whole chunks of work over threads instead."""
 from __future__ import annotations
 
 import contextlib
+import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Iterator, Sequence, TypeVar
@@ -49,6 +50,16 @@ def _one_thread_worker() -> None:
     """Initializer of `spread`'s threads: their torch ops run on themselves (created inside a
     `single_threaded` block, so the global count is 1 already)."""
     torch.set_num_threads(1)
+
+
+def _forget_pools() -> None:
+    """In a forked child the pools' threads are gone: make new ones when needed."""
+    global _pools_lock
+    _pools.clear()
+    _pools_lock = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_pools)
 
 
 def _pool(workers: int) -> ThreadPoolExecutor:

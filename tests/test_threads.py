@@ -146,10 +146,10 @@ def test_spread_works_in_a_forked_child():
         return torch.full((2,), float(i))
 
     with with_threads(2):
-        spread(work, [0, 1])  # the parent's pool exists
+        spread(work, list(range(8)))  # the parent's pool exists, its threads idle
     ctx = multiprocessing.get_context("fork")
-    with ctx.Pool(1) as pool:
-        assert pool.apply(_spread_in_child, ()) == [0.0, 2.0, 4.0]
+    with ctx.Pool(1) as pool:  # without gcsa_hloc.threads' fork handler the child hangs
+        assert pool.apply_async(_spread_in_child, ()).get(timeout=60) == [0.0, 2.0, 4.0]
 
 
 def _spread_in_child():
