@@ -5,6 +5,9 @@ import numpy as np
 import pycolmap
 
 from gcsa_hloc import features
+from gcsa_hloc.capture import Capture
+from gcsa_hloc.ground_truth import VAL_SESSIONS
+from gcsa_hloc.io import write_global_descriptors
 
 PIPELINE_ARGS = ["--train_conf", "tiny", "--num_label_candidates", "16", "--num_pairs_map", "5"]
 CAMERA = pycolmap.Camera(model="PINHOLE", width=320, height=240, params=[260, 255, 161.3, 118.7])
@@ -40,6 +43,22 @@ def shared_features(tmp_path_factory, scene: Path, names: list[str]) -> Path:
     path = tmp_path_factory.getbasetemp() / "shared-features" / "feats.h5"
     return features.main(features.DEFAULT_CONF, scene / "sessions", image_list=names,
                          feature_path=path)
+
+
+def step_inputs(tmp_path_factory, scene: Path, folder_name: str, dim: int
+                ) -> tuple[list[str], Path, Path]:
+    """Inputs of tiny step runs on `scene`: its map image names, the shared default features of
+    its map and query_val images, and a new folder holding `global.h5`, seeded random
+    `dim`-D global descriptors of them (any hloc file works)."""
+    cap = Capture(scene)
+    db = [r.name for r in cap.session("map").images()]
+    val = [r.name for s in VAL_SESSIONS for r in cap.session(s).query_images()]
+    feats = shared_features(tmp_path_factory, scene, db + val)
+    folder = tmp_path_factory.mktemp(folder_name)
+    desc = np.random.default_rng(0).normal(size=(len(db + val), dim))
+    write_global_descriptors(folder / "global.h5", db + val,
+                             desc / np.linalg.norm(desc, axis=1, keepdims=True))
+    return db, feats, folder
 
 
 def replace_line(path: Path, contains: str, new: str) -> int:

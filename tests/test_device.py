@@ -3,17 +3,15 @@ one place (`backends.resolve_device`), and the CUDA / CPU defaults of the main j
 import logging
 
 import h5py
-import numpy as np
 import pytest
 import torch
 
 from clitest import assert_fails_cleanly, run_cli
 from gcsa_hloc import features, global_features, ground_truth, matching, pairs_from_gcsa
 from gcsa_hloc.backends import resolve_device
-from gcsa_hloc.capture import Capture
 from gcsa_hloc.errors import UnknownNameError, UserError
-from gcsa_hloc.io import list_h5_names, write_global_descriptors, write_pairs
-from helpers import shared_features
+from gcsa_hloc.io import list_h5_names, write_pairs
+from helpers import step_inputs
 from pipelines import lamar_localize
 
 CUDA = torch.cuda.is_available()
@@ -70,14 +68,7 @@ def test_main_job_parses_no_default_for_label_matcher_and_train_conf():
 def small(tiny_scene, tmp_path_factory):
     """Inputs of tiny step runs: the scene, the default features of its map and query_val
     images (shared with other tests), a seeded random global descriptor file, two map pairs."""
-    cap = Capture(tiny_scene)
-    db = [r.name for r in cap.session("map").images()]
-    val = [r.name for s in ground_truth.VAL_SESSIONS for r in cap.session(s).query_images()]
-    feats = shared_features(tmp_path_factory, tiny_scene, db + val)
-    folder = tmp_path_factory.mktemp("device")
-    desc = np.random.default_rng(0).normal(size=(len(db + val), 8))
-    write_global_descriptors(folder / "global.h5", db + val,
-                             desc / np.linalg.norm(desc, axis=1, keepdims=True))
+    db, feats, folder = step_inputs(tmp_path_factory, tiny_scene, "device", 8)
     write_pairs(folder / "pairs.txt", [(db[0], db[1]), (db[1], db[2])])
     (folder / "one.txt").write_text(f"{db[0]}\n")
     return tiny_scene, feats, folder, db

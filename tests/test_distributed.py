@@ -12,10 +12,9 @@ import h5py
 import numpy as np
 import pytest
 
-from gcsa_hloc import distributed, features, ground_truth, matching
-from gcsa_hloc.capture import Capture
-from gcsa_hloc.io import H5Appender, list_h5_names, write_global_descriptors, write_pairs
-from helpers import shared_features
+from gcsa_hloc import distributed, features, matching
+from gcsa_hloc.io import H5Appender, list_h5_names, write_pairs
+from helpers import step_inputs
 
 # Runs a list of step calls (one JSON spec) and writes how many images / pairs this process
 # computed per job to <calls>.<rank>; the same script runs with and without torchrun.
@@ -110,14 +109,7 @@ def no_parts(folder: Path) -> None:
 def scene_inputs(tiny_scene, tmp_path_factory):
     """Images, features of the map and query_val images, a global descriptor file (seeded
     random: any hloc file works), map pairs for mnn and LightGlue."""
-    cap = Capture(tiny_scene)
-    db = [r.name for r in cap.session("map").images()]
-    val = [r.name for s in ground_truth.VAL_SESSIONS for r in cap.session(s).query_images()]
-    feats = shared_features(tmp_path_factory, tiny_scene, db + val)
-    folder = tmp_path_factory.mktemp("dist-inputs")
-    desc = np.random.default_rng(0).normal(size=(len(db + val), 16))
-    write_global_descriptors(folder / "global.h5", db + val,
-                             desc / np.linalg.norm(desc, axis=1, keepdims=True))
+    db, feats, folder = step_inputs(tmp_path_factory, tiny_scene, "dist-inputs", 16)
     pairs = [(a, b) for i, a in enumerate(db[:10]) for b in db[i + 1:10]]  # 45 pairs
     write_pairs(folder / "pairs-mnn.txt", pairs)
     phones = [n for n in db if "/ios_" in n]
