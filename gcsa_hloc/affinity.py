@@ -85,9 +85,8 @@ def check_conf(conf: dict) -> None:
             raise UserError(f"Affinity option {key!r} must be true or false, not {conf[key]!r}.")
 
 
-# Most candidate pairs (blocks x N x N) per chunk of `positional_db` (bounded temporaries), and
-# per step of its pair filter (temporaries that stay in the CPU cache).
-_BLOCK_PAIRS, _CACHED_PAIRS = 1 << 20, 1 << 15
+# Most candidate pairs (blocks x N x N) per chunk of `positional_db`: bounded temporaries.
+_BLOCK_PAIRS = 1 << 20
 
 
 @single_threaded()
@@ -114,12 +113,8 @@ def _positional_blocks(cam_to_world: Tensor, has_pose: Tensor, conf: dict) -> Te
     geometry = (math.radians(conf["angle_deg"]), conf["max_dz"], conf["early_out_defect"],
                 conf["mirror_defect"])
     p32, h32 = pos.to(torch.float32), heading.to(torch.float32)  # a filter: float32 is enough
-    keep = torch.empty(B, N, N, dtype=torch.bool, device=T.device)
-    step = max(1, _CACHED_PAIRS // (N * N))  # broadcast temporaries that stay in the CPU cache
-    for b in range(0, B, step):
-        part = slice(b, b + step)
-        keep[part] = fov_may_overlap(p32[part, :, None], h32[part, :, None], p32[part, None],
-                                     h32[part, None], conf["radius"], *geometry)
+    keep = fov_may_overlap(p32[:, :, None], h32[:, :, None], p32[:, None], h32[:, None],
+                           conf["radius"], *geometry)  # per-camera trig, broadcast
     keep &= torch.ones(N, N, dtype=torch.bool, device=T.device).triu(1)
     keep &= has_pose[:, :, None] & has_pose[:, None]
     flat = torch.nonzero(keep.flatten()).flatten()  # b * N * N + i * N + j
