@@ -16,6 +16,7 @@ import random
 import time
 from pathlib import Path
 
+import h5py
 import numpy as np
 import torch
 
@@ -43,8 +44,15 @@ def capped(f: dict, cap: int | None, scores: np.ndarray) -> tuple[dict, np.ndarr
 
 def main(outputs: Path, num_pairs: int, threads: int, seed: int = 0) -> None:
     torch.set_num_threads(threads)
-    feats = next((outputs / "features").glob("*/features.h5"))
+    feats = sorted((outputs / "features").glob("*/features.h5"))
     pairs = [p for f in sorted((outputs / "pairs").glob("*/pairs.txt")) for p in read_pairs(f)]
+    if not pairs:
+        raise SystemExit(f"error: --outputs {outputs} holds no pairs/*/pairs.txt: give the "
+                         "folder of a finished lamar_localize run.")
+    if len(feats) != 1:
+        raise SystemExit(f"error: --outputs {outputs} holds {len(feats)} features/*/features.h5 "
+                         "files: give the folder of a run with one local feature conf.")
+    feats = feats[0]
     pairs = random.Random(seed).sample(sorted(set(pairs)), min(num_pairs, len(set(pairs))))
     base = matching.confs[matching.DEFAULT_CONF]["model"]
     matchers = {name: (matching.LightGlueMatcher({**base, **over}, torch.device("cpu")), cap)
@@ -52,7 +60,6 @@ def main(outputs: Path, num_pairs: int, threads: int, seed: int = 0) -> None:
     times = {name: [] for name in VARIANTS}
     kept = {name: [] for name in VARIANTS}
     count = {name: [] for name in VARIANTS}
-    import h5py
     with matching.FeatureCache([feats]) as cache, h5py.File(feats, "r") as h5:
         for a, b in pairs:
             fa, fb = cache.get(a), cache.get(b)
@@ -82,4 +89,6 @@ if __name__ == "__main__":
     parser.add_argument("--num_pairs", type=int, default=80)
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args()
+    if args.num_pairs < 1 or args.threads < 1:
+        parser.error("--num_pairs and --threads must be >= 1")
     main(args.outputs, args.num_pairs, args.threads)
