@@ -9,8 +9,9 @@ importable, its own extractor confs (e.g. `superpoint_aachen`) are run by hloc i
 Images are never up-sampled: `resize_max=None` keeps the original size, and a `resize_max`
 only shrinks larger images (cv2 area interpolation, as hloc). Measured on 2 CPU cores, batching
 same-size images through ALIKED is slower than one image at a time (0.35 vs 0.32 s/image for
-aliked-n16 at 320 px) and needs a fixed keypoint count, so images are processed one by one.
-The extractor runs on `device` (`--device`; default CUDA when available); under torchrun each
+aliked-n16 at 320 px) and needs a fixed keypoint count, so images are processed one by one:
+on the CPU one image per torch thread (`threads.spread_items`: 1.34-1.42x faster on 2 cores
+than each image on both, and the features then equal a 1-thread run's). The extractor runs on `device` (`--device`; default CUDA when available); under torchrun each
 rank extracts its share of the images and rank 0 merges them (`gcsa_hloc.distributed`).
 """
 from __future__ import annotations
@@ -30,6 +31,7 @@ from .distributed import h5_share, init_distributed, on_first_rank, rank_note
 from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, command,
                      existing_dir, existing_file, output_dir, positive)
 from .io import check_h5_output, output_path, read_image_list
+from .threads import spread_items
 
 confs = {
     "aliked-n16": {
@@ -228,8 +230,10 @@ def main(
         logger.info("Extracting %s features of %d images into %s%s.", conf["model"]["name"],
                     len(share.items), feature_path, rank_note(d, share))
         model = build_extractor(conf["model"], d.device) if share.items else None
-        for name in tqdm(share.items, desc="features", smoothing=0.1):
-            feats = extract_image(model, read_image(image_dir / name, name), conf)
+        extracted = spread_items(lambda n: extract_image(model, read_image(image_dir / n, n), conf),
+                                 share.items, d.device)
+        for name, feats in zip(share.items, tqdm(extracted, "features", len(share.items),
+                                                 smoothing=0.1)):
             output.add(name, {
                 "keypoints": feats["keypoints"],
                 "descriptors": feats["descriptors"].astype(half),

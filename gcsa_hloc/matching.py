@@ -6,9 +6,11 @@ with `matches0` int16 (N_a,) (index into b's keypoints or -1) and `matching_scor
 skipped.
 
 Matchers:
-- `aliked+lightglue` (default), `disk+lightglue`: LightGlue, one pair at a time. Measured on
-  2 CPU cores, batching pairs is not faster (0.57 vs 0.54 s/pair at 512 keypoints) and turns
-  off LightGlue's adaptive depth/width, which is what makes it fast.
+- `aliked+lightglue` (default), `disk+lightglue`: LightGlue, one pair at a time, on the CPU
+  one pair per torch thread (`threads.spread_items`: 1.22-1.25x faster on 2 cores than each
+  pair on both, and the matches then equal a 1-thread run's). Measured on 2 CPU cores,
+  batching pairs is not faster (0.57 vs 0.54 s/pair at 512 keypoints) and turns off
+  LightGlue's adaptive depth/width, which is what makes it fast.
 - `mnn`: mutual nearest neighbours of the (cosine) descriptor similarities with a ratio test
   and a minimum similarity, batched over pairs in torch; ~100x faster than LightGlue on CPU,
   meant for labelling many candidate pairs (ground_truth.py).
@@ -37,6 +39,7 @@ from .errors import (FormatError, MissingInputError, UnknownNameError, UserError
                      existing_file, output_dir)
 from .io import (check_h5_output, list_h5_names, names_to_pair, names_to_pair_old,
                  opened_h5, read_features, read_pairs, unique_pairs)
+from .threads import spread_items
 
 confs = {
     "aliked+lightglue": {
@@ -162,13 +165,11 @@ class LightGlueMatcher:
 
 def _pad(tensors: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
     """Zero-pad (N_i, D) tensors into (B, max N, D) plus a validity mask (B, max N)."""
-    n = max(1, max(len(t) for t in tensors))
-    out = tensors[0].new_zeros((len(tensors), n, tensors[0].shape[1]))
-    mask = torch.zeros((len(tensors), n), dtype=torch.bool)
-    for i, t in enumerate(tensors):
-        out[i, :len(t)] = t
-        mask[i, :len(t)] = True
-    return out, mask
+    lengths = torch.tensor([len(t) for t in tensors])
+    n = max(1, int(lengths.max()))
+    out = torch.nn.utils.rnn.pad_sequence(list(tensors), batch_first=True)
+    out = torch.nn.functional.pad(out, (0, 0, 0, n - out.shape[1]))  # all empty: one zero row
+    return out, torch.arange(n)[None] < lengths[:, None]
 
 
 @torch.no_grad()
@@ -219,8 +220,9 @@ def _iter_matches(conf: dict, pairs: list[tuple[str, str]], cache: FeatureCache,
         return  # an idle rank builds no model
     if model_conf["name"] == "lightglue":
         matcher = LightGlueMatcher(model_conf, device)
-        for a, b in tqdm(pairs, desc="lightglue", smoothing=0.1):
-            m, s = matcher(cache.get(a, 0), cache.get(b, ref_index))
+        inputs = ((cache.get(a, 0), cache.get(b, ref_index)) for a, b in pairs)
+        outputs = spread_items(lambda f: matcher(*f), inputs, device)
+        for (a, b), (m, s) in zip(pairs, tqdm(outputs, "lightglue", len(pairs), smoothing=0.1)):
             yield a, b, m, s
         return
     bs = batch_size(model_conf)

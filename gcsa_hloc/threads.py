@@ -1,12 +1,14 @@
-"""Torch CPU threads for kernels made of many small element-wise ops: run each op on the calling
-thread, and spread whole chunks of work over threads instead."""
+"""Torch CPU threads for kernels made of many small element-wise ops, and for networks run item
+by item: run each op on the calling thread, and spread whole chunks or items over threads
+instead."""
 from __future__ import annotations
 
 import contextlib
 import os
 import threading
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from typing import Callable, Iterator, Sequence, TypeVar
+from typing import Callable, Iterable, Iterator, Sequence, TypeVar
 
 import torch
 from torch import Tensor
@@ -101,3 +103,31 @@ def spread_batch(fn: Callable[[slice], Tensor], size: int, device: torch.device,
         if step >= size:
             return fn(slice(0, size))
         return torch.cat(spread(fn, [slice(b, b + step) for b in range(0, size, step)]))
+
+
+def spread_items(fn: Callable[[T], R], items: Iterable[T], device: torch.device | str,
+                 ahead: int = 2) -> Iterator[R]:
+    """fn(item) for each item, in order, as the items come: on the CPU each item runs whole on
+    one of the torch threads (`spread`'s pool, ops serial), at most `ahead` items per thread
+    ahead of the consumer; on a GPU or with one thread, on this thread.
+
+    For a network run image by image or pair by pair (local features, LightGlue): on 2 cores
+    an item per thread is 1.2-1.4x faster than splitting each layer over both threads, and the
+    outputs no longer depend on the thread count (a convolution or matrix product split over
+    threads rounds differently). `items` is read on this thread (e.g. from an h5 file)."""
+    if torch.device(device).type != "cpu" or available_threads() <= 1:
+        yield from map(fn, items)
+        return
+    with single_threaded():
+        workers = available_threads()
+        running: deque = deque()
+        try:
+            for item in items:
+                running.append(_pool(workers).submit(fn, item))
+                if len(running) >= ahead * workers:
+                    yield running.popleft().result()
+            while running:
+                yield running.popleft().result()
+        finally:
+            for future in running:
+                future.cancel()

@@ -5,6 +5,7 @@ import cv2
 import h5py
 import numpy as np
 import pytest
+import torch
 
 from gcsa_hloc import features
 from gcsa_hloc.capture import Capture
@@ -77,6 +78,27 @@ def test_existing_images_are_skipped(images, extracted, tmp_path, monkeypatch):
         np.testing.assert_array_equal(before[k], after[k])
     features.main("aliked-n16", root, image_list=names, feature_path=path)
     assert len(calls) == 1
+
+
+def test_features_do_not_depend_on_the_thread_count(images, tmp_path):
+    """Each image runs whole on one torch thread (`threads.spread_items`): 2 threads give a
+    1-thread run's bits, float32 descriptors included (a convolution split over 2 threads
+    rounds differently, ~1e-6)."""
+    root, names = images
+    before = torch.get_num_threads()
+    out = {}
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            out[n] = features.main("aliked-n16", root, image_list=names, as_half=False,
+                                   feature_path=tmp_path / f"feats-{n}.h5")
+    finally:
+        torch.set_num_threads(before)
+    for name in names:
+        one, two = read_features(out[1], name), read_features(out[2], name)
+        assert one.keys() == two.keys()
+        for k in one:
+            np.testing.assert_array_equal(one[k], two[k])
 
 
 def test_resize_max_shrinks_and_scales_back(images, tmp_path):

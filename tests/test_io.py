@@ -220,3 +220,30 @@ def test_matches_flat_read_legacy_keys_and_name_a_missing_pair(tmp_path):
     assert idx0.tolist() == [0, 1, 0, 1] and idx1.tolist() == [1, 0, 0, 1]  # d's stored reversed
     with pytest.raises(KeyError, match=r"Pair \(q/a.jpg, db/e.jpg\) is not in the matches file"):
         io.read_matches_flat(path, [*pairs, ("q/a.jpg", "db/e.jpg")])
+
+
+def test_matches_flat_equal_read_matches_pair_by_pair(tmp_path):
+    """The low-level fast path of read_matches_flat gives read_matches' arrays: both
+    orientations, an image without keypoints, and a pair lacking its scores (an error)."""
+    rng = np.random.default_rng(0)
+    path = tmp_path / "matches.h5"
+    pairs = []
+    with h5py.File(path, "w") as fd:
+        for i in range(12):
+            a, b = f"q/{i}.jpg", f"db/{i % 5}.jpg"
+            n = 0 if i == 4 else int(rng.integers(1, 40))
+            m = np.where(rng.random(n) < 0.6, rng.integers(0, 30, n), -1).astype(np.int16)
+            key = io.names_to_pair(*((b, a) if i % 3 == 0 else (a, b)))  # a third reversed
+            fd[f"{key}/matches0"] = m
+            fd[f"{key}/matching_scores0"] = rng.random(n).astype(np.float16)
+            pairs.append((a, b))
+        fd["q-x.jpg/db-y.jpg/matches0"] = np.zeros(3, np.int16)
+    owner, idx0, idx1, scores = io.read_matches_flat(path, pairs, min_score=0.2)
+    for i, (a, b) in enumerate(pairs):
+        m, s = io.read_matches(path, a, b)
+        keep = s >= 0.2
+        np.testing.assert_array_equal(np.stack([idx0, idx1], -1)[owner == i], m[keep])
+        np.testing.assert_array_equal(scores[owner == i], s[keep].astype(np.float32))
+    assert (owner == 4).sum() == 0
+    with pytest.raises(FormatError, match=r"Pair \(q/x.jpg, db/y.jpg\) .* lacks"):
+        io.read_matches_flat(path, [("q/x.jpg", "db/y.jpg")])

@@ -3,11 +3,13 @@ batch slices; and that the affinities give the same numbers at any thread count.
 import math
 import threading
 
+import pytest
 import torch
 
 from gcsa_hloc.affinity import heading_affinity, positional_db, radio_affinity
 from gcsa_hloc.geometry import fov_may_overlap, fov_overlap_views, sector_overlap
-from gcsa_hloc.threads import available_threads, single_threaded, spread, spread_batch
+from gcsa_hloc.threads import (available_threads, single_threaded, spread, spread_batch,
+                               spread_items)
 
 
 def with_threads(n: int):
@@ -155,3 +157,43 @@ def test_spread_works_in_a_forked_child():
 def _spread_in_child():
     with with_threads(2):
         return [float(t[0]) for t in spread(lambda i: torch.full((1,), 2.0 * i), [0, 1, 2])]
+
+
+def test_spread_items_keeps_order_reads_ahead_boundedly_and_runs_on_the_pool():
+    read, seen = [], {}
+
+    def items():
+        for i in range(20):
+            read.append(i)
+            yield i
+
+    def work(i):
+        seen[i] = (threading.get_ident(), torch.get_num_threads())
+        return i * i
+
+    with with_threads(2):
+        outputs = spread_items(work, items(), "cpu", ahead=2)
+        assert next(outputs) == 0
+        assert len(read) <= 2 * 2 + 1  # not the whole input at once
+        assert list(outputs) == [i * i for i in range(1, 20)]
+        assert torch.get_num_threads() == 2  # restored once exhausted
+    assert all(n == 1 for _, n in seen.values())
+    assert threading.get_ident() not in {t for t, _ in seen.values()}
+    seen.clear()
+    with with_threads(2):  # a GPU device: on this thread, as the items come
+        assert list(spread_items(work, range(3), "cuda")) == [0, 1, 4]
+    assert {t for t, _ in seen.values()} == {threading.get_ident()}
+
+
+def test_spread_items_raises_the_error_of_an_item():
+    def work(i):
+        if i == 3:
+            raise ValueError("item 3")
+        return i
+
+    with with_threads(2):
+        outputs = spread_items(work, range(8), "cpu")
+        assert [next(outputs) for _ in range(3)] == [0, 1, 2]
+        with pytest.raises(ValueError, match="item 3"):
+            next(outputs)
+        assert torch.get_num_threads() == 2

@@ -55,6 +55,16 @@ def _pair_group(fd: h5py.File, name0: str, name1: str, groups: dict | None = Non
     return fd[key], reverse
 
 
+def _as_matches(matches0: np.ndarray, scores0: np.ndarray, reverse: bool
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """hloc's (K, 2) [idx0, idx1] matches and their scores from a pair's datasets."""
+    idx = np.where(matches0 != -1)[0]
+    matches = np.stack([idx, matches0[idx]], -1).astype(np.int64)
+    if reverse:
+        matches = np.flip(matches, -1).copy()
+    return matches, scores0[idx]
+
+
 def read_matches(h5: Path | str | h5py.File, name0: str, name1: str, groups: dict | None = None
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Matches (K, 2) int64 [idx0, idx1] and their scores (K,), as hloc's get_matches.
@@ -68,11 +78,34 @@ def read_matches(h5: Path | str | h5py.File, name0: str, name1: str, groups: dic
             raise FormatError(f"Pair ({name0}, {name1}) in {fd.filename} lacks the "
                               "'matches0' / 'matching_scores0' datasets.")
         matches, scores = (d[()] for d in dsets)
-    idx = np.where(matches != -1)[0]
-    matches = np.stack([idx, matches[idx]], -1).astype(np.int64)
-    if reverse:
-        matches = np.flip(matches, -1).copy()
-    return matches, scores[idx]
+    return _as_matches(matches, scores, reverse)
+
+
+def _read_dataset(fd: h5py.File, path: str) -> np.ndarray | None:
+    """The dataset at `path` of an open file, None if there is none: through h5py's low-level
+    API, 3-4x cheaper per dataset than `group.get` + `[()]` (checked, KeyError or a non-dataset
+    there gives None and the caller's slow path)."""
+    try:
+        dset = h5py.h5d.open(fd.id, path.encode())
+    except (KeyError, ValueError, TypeError):
+        return None
+    out = np.empty(dset.shape, dset.dtype)
+    if out.size:  # HDF5 reads no empty selection
+        dset.read(h5py.h5s.ALL, h5py.h5s.ALL, out)
+    return out
+
+
+def _read_pair_fast(fd: h5py.File, name0: str, name1: str
+                    ) -> tuple[np.ndarray, np.ndarray] | None:
+    """`read_matches` of a pair under hloc's current key (either orientation), None where it
+    needs the slow path (a legacy key, a missing pair or dataset: that path names it)."""
+    for key, reverse in ((names_to_pair(name0, name1), False),
+                         (names_to_pair(name1, name0), True)):
+        matches = _read_dataset(fd, f"{key}/matches0")
+        if matches is not None:
+            scores = _read_dataset(fd, f"{key}/matching_scores0")
+            return None if scores is None else _as_matches(matches, scores, reverse)
+    return None
 
 
 def read_matches_flat(matches: Path, pairs: Sequence[tuple[str, str]], min_score: float | None
@@ -87,7 +120,7 @@ def read_matches_flat(matches: Path, pairs: Sequence[tuple[str, str]], min_score
     groups: dict = {}
     with opened_h5(matches) as fd:
         for i, (a, b) in enumerate(pairs):
-            m, s = read_matches(fd, a, b, groups)
+            m, s = _read_pair_fast(fd, a, b) or read_matches(fd, a, b, groups)
             if min_score is not None:
                 m, s = m[s >= min_score], s[s >= min_score]
             owner.append(np.full(len(m), i, np.int64))

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from .layout import Building, Design, Room
@@ -184,8 +185,12 @@ _worker_building: Building | None = None
 
 
 def _init_worker(building: Building) -> None:
+    """Keep the building, and run numpy's BLAS on the worker's own thread: the workers already
+    use every core, and BLAS threads of each on top made 2 workers slower than 1 (24.7 vs 21.4 s
+    for the default scene's 467 images; 11.4 s so limited, the same bytes)."""
     global _worker_building
     _worker_building = building
+    threadpool_limits(1, "blas")
 
 
 def _render_in_worker(job: RenderJob) -> None:

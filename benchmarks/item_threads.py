@@ -1,0 +1,99 @@
+"""Networks run item by item on the CPU: each image / pair split over all torch threads (before)
+against one item per thread (`gcsa_hloc.threads.spread_items`, what features.py and matching.py
+do now), on the images and pairs of a main-job run, rounds of the two interleaved so that load
+hits both alike; and whether the outputs equal a 1-thread run's, bit for bit.
+
+    python benchmarks/item_threads.py --outputs outputs [--num_images 48] [--num_pairs 80]
+
+`--outputs` is the folder of a `pipelines.lamar_localize` run (its scene images, features and
+pairs are read, nothing is written). Run on an otherwise idle machine: the ratio is the point.
+"""
+from __future__ import annotations
+
+import argparse
+import random
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from gcsa_hloc import features, matching
+from gcsa_hloc.io import read_pairs
+from gcsa_hloc.threads import spread_items
+
+ROUNDS = 3
+
+
+def timed(fn: Callable[[], list]) -> tuple[float, list]:
+    start = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - start, out
+
+
+def same(a: Sequence, b: Sequence) -> bool:
+    """Outputs of two runs equal, bit for bit (dicts or tuples of arrays per item)."""
+    def arrays(x):
+        return list(x.values()) if isinstance(x, dict) else list(x)
+    return all(np.array_equal(np.asarray(u), np.asarray(v)) for x, y in zip(a, b)
+               for u, v in zip(arrays(x), arrays(y)))
+
+
+def compare(what: str, fn: Callable, items: list, threads: int) -> None:
+    """Print s/item of both ways over ROUNDS interleaved rounds, and the check against 1 thread."""
+    torch.set_num_threads(1)
+    reference = [fn(item) for item in items]
+    torch.set_num_threads(threads)
+    fn(items[0])  # warm-up
+    before, after = [], []
+    for _ in range(ROUNDS):
+        t, split = timed(lambda: [fn(item) for item in items])
+        before.append(t / len(items))
+        t, spread = timed(lambda: list(spread_items(fn, items, "cpu")))
+        after.append(t / len(items))
+    b, a = np.median(before), np.median(after)
+    print(f"  {what:<22} {b:7.4f} s  {a:7.4f} s  {b / a:5.2f}x   "
+          f"split equals 1 thread: {same(split, reference)}, one per thread: "
+          f"{same(spread, reference)}")
+
+
+def main(outputs: Path, num_images: int, num_pairs: int, threads: int, seed: int = 0) -> None:
+    feats = sorted((outputs / "features").glob("*/features.h5"))
+    pairs = sorted({p for f in sorted((outputs / "pairs").glob("*/pairs.txt"))
+                    for p in read_pairs(f)})
+    scenes = sorted((outputs / "scenes").glob("*/sessions"))
+    if len(feats) != 1 or not pairs or len(scenes) != 1:
+        raise SystemExit(f"error: --outputs {outputs} is not the folder of one finished "
+                         "lamar_localize run on a synthetic scene (one features file, its "
+                         "pairs, one scene).")
+    rng = random.Random(seed)
+    image_dir = scenes[0]
+    names = rng.sample(sorted(str(p.relative_to(image_dir)) for p in image_dir.rglob("*.jpg")),
+                       num_images)
+    pairs = rng.sample(pairs, min(num_pairs, len(pairs)))
+    conf = features.confs[features.DEFAULT_CONF]
+    extractor = features.build_extractor(conf["model"], torch.device("cpu"))
+    images = [features.read_image(image_dir / n, n) for n in names]
+    matcher = matching.LightGlueMatcher(matching.confs[matching.DEFAULT_CONF]["model"],
+                                        torch.device("cpu"))
+    with matching.FeatureCache(feats) as cache:
+        inputs = [(cache.get(a), cache.get(b)) for a, b in pairs]
+    print(f"{len(images)} images and {len(inputs)} pairs of {outputs}, {threads} torch threads, "
+          f"median of {ROUNDS} interleaved rounds; s/item with each item on all threads "
+          "(before), one item per thread (after), ratio:")
+    compare(f"{features.DEFAULT_CONF} features", lambda im: features.extract_image(
+        extractor, im, conf), images, threads)
+    compare("LightGlue matching", lambda f: matcher(*f), inputs, threads)
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--outputs", type=Path, default=Path("outputs"))
+    parser.add_argument("--num_images", type=int, default=48)
+    parser.add_argument("--num_pairs", type=int, default=80)
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    if min(args.num_images, args.num_pairs, args.threads) < 1:
+        parser.error("--num_images, --num_pairs and --threads must be >= 1")
+    main(args.outputs, args.num_images, args.num_pairs, args.threads)
