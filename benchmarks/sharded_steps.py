@@ -3,8 +3,10 @@
 
 Times the step CLIs as a user runs them (process start and model build included): local
 features, LightGlue matching and the batched mutual-NN matching of the labels, and says whether
-the merged outputs equal the one-process files (values may differ in the last float bits
-between thread counts: the max difference is printed, and the share of identical matches).
+the merged outputs equal the one-process files (the max difference is printed, and the share
+of identical matches: features and LightGlue run one item per thread in either, so they
+should be identical; the batched mutual-NN may differ in the last float bits between thread
+counts).
 
     python benchmarks/sharded_steps.py [--scene DIR] [--images 96] [--lightglue_pairs 150]
 """

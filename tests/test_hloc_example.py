@@ -40,17 +40,25 @@ def overall(report: dict, reranker: str, k: int, threshold: str = "5deg_1m") -> 
         s["num_queries"] for s in sessions)
 
 
+# Lowest top-1 (5 deg, 1 m) recall each pair generation must reach on the 15 tiny queries.
+# gcsa's top 1 after 3 epochs of the tiny conf is a draw of its training: training seeds 0-5
+# gave 20.0, 46.7, 33.3, 46.7, 46.7 and 40.0 % (8c6b6f2; seed 0 is the one tested, 40 % with the
+# features of 2-thread convolutions before); 2 of 15 queries still tells it from a broken
+# re-ranker (~0). `none` has no training: 60 %.
+TOP1_FLOOR = {"none": 30.0, "gcsa": 13.3}
+
+
 def test_localizes(run):
-    """Measured on the tiny scene (15 queries): top-10 (5 deg, 1 m) recall 73 % with either
-    pair generation, top-1 60 % (none) and 40 % (gcsa, 3 epochs of the tiny conf); top-10
-    (1 deg, 10 cm) 60-67 %. A broken map, matching or localization gives ~0."""
+    """Measured on the tiny scene (15 queries): top-10 (5 deg, 1 m) recall 60-73 % with either
+    pair generation, top-1 see TOP1_FLOOR; top-10 (1 deg, 10 cm) 60-67 %. A broken map,
+    matching or localization gives ~0."""
     dataset, outputs, report = run
     assert set(report) == {"none", "gcsa"}
     for reranker in ("none", "gcsa"):
         assert set(report[reranker]) == {1, 10}
         assert set(report[reranker][10]) == {"query_val_hololens", "query_val_phone"}
         assert overall(report, reranker, 10) >= 60.0, report[reranker]
-        assert overall(report, reranker, 1) >= 30.0, report[reranker]
+        assert overall(report, reranker, 1) >= TOP1_FLOOR[reranker], report[reranker]
         assert overall(report, reranker, 10, "1deg_10cm") >= 40.0, report[reranker]
         results = read_results(outputs / f"results-{reranker}10.txt")
         assert set(results) <= set(read_results(dataset / hloc_export.QUERY_GT))
