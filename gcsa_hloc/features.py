@@ -10,9 +10,10 @@ Images are never up-sampled: `resize_max=None` keeps the original size, and a `r
 only shrinks larger images (cv2 area interpolation, as hloc). Measured on 2 CPU cores, batching
 same-size images through ALIKED is slower than one image at a time (0.35 vs 0.32 s/image for
 aliked-n16 at 320 px) and needs a fixed keypoint count, so images are processed one by one:
-on the CPU one image per torch thread (`threads.spread_items`: 1.34-1.42x faster on 2 cores
-than each image on both, and the features then equal a 1-thread run's). The extractor runs on `device` (`--device`; default CUDA when available); under torchrun each
-rank extracts its share of the images and rank 0 merges them (`gcsa_hloc.distributed`).
+on the CPU one image per torch thread (`threads.spread_items`: 1.34-1.45x faster on 2 cores
+than each image on both, and the features then equal a 1-thread run's). The extractor runs
+on `device` (`--device`; default CUDA when available); under torchrun each rank extracts its
+share of the images and rank 0 merges them (`gcsa_hloc.distributed`).
 """
 from __future__ import annotations
 

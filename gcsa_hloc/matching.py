@@ -7,7 +7,7 @@ skipped.
 
 Matchers:
 - `aliked+lightglue` (default), `disk+lightglue`: LightGlue, one pair at a time, on the CPU
-  one pair per torch thread (`threads.spread_items`: 1.22-1.25x faster on 2 cores than each
+  one pair per torch thread (`threads.spread_items`: 1.22-1.28x faster on 2 cores than each
   pair on both, and the matches then equal a 1-thread run's). Measured on 2 CPU cores,
   batching pairs is not faster (0.57 vs 0.54 s/pair at 512 keypoints) and turns off
   LightGlue's adaptive depth/width, which is what makes it fast.

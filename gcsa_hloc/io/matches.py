@@ -82,9 +82,9 @@ def read_matches(h5: Path | str | h5py.File, name0: str, name1: str, groups: dic
 
 
 def _read_dataset(fd: h5py.File, path: str) -> np.ndarray | None:
-    """The dataset at `path` of an open file, None if there is none: through h5py's low-level
-    API, 3-4x cheaper per dataset than `group.get` + `[()]` (checked, KeyError or a non-dataset
-    there gives None and the caller's slow path)."""
+    """The dataset at `path` of an open file, or None where there is none (or no dataset):
+    through h5py's low-level API, which makes `read_matches_flat` 1.6x faster than `group.get`
+    + `[()]` per dataset (23 040 label pairs: 6.2 vs 10.1 s)."""
     try:
         dset = h5py.h5d.open(fd.id, path.encode())
     except (KeyError, ValueError, TypeError):
