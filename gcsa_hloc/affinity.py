@@ -145,7 +145,8 @@ def radio_affinity(
     def blocks(part: slice) -> Tensor:
         x = radio[part].to(torch.float64)
         if x.shape[-1]:
-            x = x - x.amax(dim=(1, 2), keepdim=True).clamp(min=0)  # smaller norms, less cancellation
+            # smaller norms, less cancellation
+            x = x - x.amax(dim=(1, 2), keepdim=True).clamp(min=0)
         sq = (x * x).sum(-1)
         d2 = sq[:, :, None] + sq[:, None, :] - 2 * x @ x.transpose(1, 2)
         s = 1 - beta * d2.clamp(min=0).sqrt()
@@ -166,7 +167,8 @@ def heading_affinity(heading: Tensor, has_heading: Tensor) -> Tensor:
         diff = torch.remainder(h[:, :, None] - h[:, None, :], 2 * math.pi)
         s = 1 - 2 * torch.minimum(diff, 2 * math.pi - diff) / math.pi
         has = has_heading[part]
-        return torch.where(has[:, :, None] & has[:, None, :], torch.nan_to_num(s), 0.0).to(torch.float32)
+        valid = has[:, :, None] & has[:, None, :]
+        return torch.where(valid, torch.nan_to_num(s), 0.0).to(torch.float32)
 
     return spread_batch(blocks, len(heading), heading.device)
 

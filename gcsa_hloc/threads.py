@@ -78,6 +78,12 @@ def available_threads() -> int:
     return threads if threads is not None else torch.get_num_threads()
 
 
+def _threads_on(device: torch.device | str) -> int:
+    """How many threads `spread_batch` / `spread_items` use on `device`: `available_threads()`
+    on the CPU, 1 on a GPU (its work is queued, not computed, by the calling thread)."""
+    return available_threads() if torch.device(device).type == "cpu" else 1
+
+
 def spread(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
     """[fn(item) for item in items], the items spread over as many threads as torch had
     outside the enclosing `single_threaded` block, each running its ops serially: a kernel
@@ -97,8 +103,7 @@ def spread_batch(fn: Callable[[slice], Tensor], size: int, device: torch.device,
     where one slice is all, in one call on this thread (its ops serially). For batched kernels
     whose items are independent."""
     with single_threaded():
-        threads = available_threads() if torch.device(device).type == "cpu" else 1
-        step = max(1, -(-size // threads))
+        step = max(1, -(-size // _threads_on(device)))
         step = min(step, most) if most else step
         if step >= size:
             return fn(slice(0, size))
@@ -115,11 +120,11 @@ def spread_items(fn: Callable[[T], R], items: Iterable[T], device: torch.device 
     an item per thread is 1.2-1.4x faster than splitting each layer over both threads, and the
     outputs no longer depend on the thread count (a convolution or matrix product split over
     threads rounds differently). `items` is read on this thread (e.g. from an h5 file)."""
-    if torch.device(device).type != "cpu" or available_threads() <= 1:
+    workers = _threads_on(device)
+    if workers <= 1:
         yield from map(fn, items)
         return
     with single_threaded():
-        workers = available_threads()
         running: deque = deque()
         try:
             for item in items:

@@ -165,6 +165,7 @@ def _separated(wx: Tensor, wy: Tensor, cg: Tensor, sg: Tensor, r: float, h: floa
     beyond_b = -(b_x * wx + b_y * wy) + r * reach > 0
     return apart | (beyond_a | beyond_b).any(0)
 
+
 def _overlap_of_pairs(wx: Tensor, wy: Tensor, gamma: Tensor, r: float, h: float) -> Tensor:
     """`_overlap_in_frame_of_a` of 1-D pairs in chunks spread over the threads
     (`gcsa_hloc.threads.spread`), skipping those `_separated` proves disjoint (0)."""

@@ -22,37 +22,21 @@ def names_to_pair_old(name0: str, name1: str) -> str:
     return names_to_pair(name0, name1, separator="_")
 
 
+def _pair_keys(name0: str, name1: str) -> list[tuple[str, bool]]:
+    """hloc's possible keys of pair (name0, name1) and whether each is stored reversed: the
+    current ones first, then the legacy ones."""
+    return [(names_to_pair(name0, name1), False), (names_to_pair(name1, name0), True),
+            (names_to_pair_old(name0, name1), False), (names_to_pair_old(name1, name0), True)]
+
+
 def find_pair(hfile: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
     """Key of (name0, name1) in an open matches file and whether it is stored reversed;
     UnknownNameError naming the pair and the file if it is not there."""
-    for key, reverse in (
-        (names_to_pair(name0, name1), False),
-        (names_to_pair(name1, name0), True),
-        (names_to_pair_old(name0, name1), False),
-        (names_to_pair_old(name1, name0), True),
-    ):
+    for key, reverse in _pair_keys(name0, name1):
         if key in hfile:
             return key, reverse
     raise UnknownNameError(
         f"Pair ({name0}, {name1}) is not in the matches file {hfile.filename}.")
-
-
-def _pair_group(fd: h5py.File, name0: str, name1: str, groups: dict | None = None
-                ) -> tuple[h5py.Group, bool]:
-    """The group of pair (name0, name1) in an open matches file and whether it is stored
-    reversed. `groups` caches the first-level groups of hloc's keys (one per first image), so
-    that reading many pairs of few queries walks the file once per query, not per pair."""
-    if groups is not None:
-        for first, second, reverse in ((name0, name1, False), (name1, name0, True)):
-            key = first.replace("/", "-")
-            if key not in groups:
-                group = fd.get(key)
-                groups[key] = group if isinstance(group, h5py.Group) else None
-            pair = None if groups[key] is None else groups[key].get(second.replace("/", "-"))
-            if isinstance(pair, h5py.Group):
-                return pair, reverse
-    key, reverse = find_pair(fd, name0, name1)  # legacy keys, and the error naming the pair
-    return fd[key], reverse
 
 
 def _as_matches(matches0: np.ndarray, scores0: np.ndarray, reverse: bool
@@ -65,14 +49,14 @@ def _as_matches(matches0: np.ndarray, scores0: np.ndarray, reverse: bool
     return matches, scores0[idx]
 
 
-def read_matches(h5: Path | str | h5py.File, name0: str, name1: str, groups: dict | None = None
+def read_matches(h5: Path | str | h5py.File, name0: str, name1: str
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Matches (K, 2) int64 [idx0, idx1] and their scores (K,), as hloc's get_matches.
 
-    `h5` may be an open file, so that reading many pairs opens it once (with a `groups` dict
-    kept across the calls, see `_pair_group`)."""
+    `h5` may be an open file, so that reading many pairs opens it once."""
     with opened_h5(h5) as fd:
-        group, reverse = _pair_group(fd, name0, name1, groups)
+        key, reverse = find_pair(fd, name0, name1)
+        group = fd[key]
         dsets = [group.get(k) for k in ("matches0", "matching_scores0")]
         if not all(isinstance(d, h5py.Dataset) for d in dsets):
             raise FormatError(f"Pair ({name0}, {name1}) in {fd.filename} lacks the "
@@ -99,8 +83,7 @@ def _read_pair_fast(fd: h5py.File, name0: str, name1: str
                     ) -> tuple[np.ndarray, np.ndarray] | None:
     """`read_matches` of a pair under hloc's current key (either orientation), None where it
     needs the slow path (a legacy key, a missing pair or dataset: that path names it)."""
-    for key, reverse in ((names_to_pair(name0, name1), False),
-                         (names_to_pair(name1, name0), True)):
+    for key, reverse in _pair_keys(name0, name1)[:2]:
         matches = _read_dataset(fd, f"{key}/matches0")
         if matches is not None:
             scores = _read_dataset(fd, f"{key}/matching_scores0")
@@ -117,10 +100,9 @@ def read_matches_flat(matches: Path, pairs: Sequence[tuple[str, str]], min_score
     missing.
     """
     owner, idx0, idx1, scores = [], [], [], []
-    groups: dict = {}
     with opened_h5(matches) as fd:
         for i, (a, b) in enumerate(pairs):
-            m, s = _read_pair_fast(fd, a, b) or read_matches(fd, a, b, groups)
+            m, s = _read_pair_fast(fd, a, b) or read_matches(fd, a, b)
             if min_score is not None:
                 m, s = m[s >= min_score], s[s >= min_score]
             owner.append(np.full(len(m), i, np.int64))
