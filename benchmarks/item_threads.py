@@ -69,8 +69,10 @@ def main(outputs: Path, num_images: int, num_pairs: int, threads: int, seed: int
                          "pairs, one scene).")
     rng = random.Random(seed)
     image_dir = scenes[0]
-    names = rng.sample(sorted(str(p.relative_to(image_dir)) for p in image_dir.rglob("*.jpg")),
-                       num_images)
+    names = sorted(str(p.relative_to(image_dir)) for p in image_dir.rglob("*.jpg"))
+    if not names:
+        raise SystemExit(f"error: --outputs {outputs}: its scene {image_dir} holds no image.")
+    names = rng.sample(names, min(num_images, len(names)))
     pairs = rng.sample(pairs, min(num_pairs, len(pairs)))
     conf = features.confs[features.DEFAULT_CONF]
     extractor = features.build_extractor(conf["model"], torch.device("cpu"))
