@@ -120,13 +120,13 @@ def _positional_blocks(cam_to_world: Tensor, has_pose: Tensor, conf: dict) -> Te
     flat = torch.nonzero(keep.flatten()).flatten()  # b * N * N + i * N + j
     i, j = flat // N, flat // (N * N) * N + flat % N  # rows of the flattened (B * N) cameras
     out = torch.zeros(B, N, N, dtype=torch.float32, device=T.device)
-    rows = out.view(B * N, N)
     if len(flat):
         pos, heading = pos.reshape(B * N, 3), heading.flatten()
-        values = fov_overlap_views(pos[i], heading[i], pos[j], heading[j], conf["radius"],
-                                   *geometry, torch.float64).to(torch.float32)
-        rows[i, j % N] = values
-        rows[j, i % N] = values
+        values = fov_overlap_views(pos.index_select(0, i), heading.index_select(0, i),
+                                   pos.index_select(0, j), heading.index_select(0, j),
+                                   conf["radius"], *geometry, torch.float64).to(torch.float32)
+        mirrored = (i - i % N) * N + (j % N) * N + i % N  # b * N * N + j * N + i
+        out.view(-1).index_copy_(0, flat, values).index_copy_(0, mirrored, values)
     out.diagonal(dim1=1, dim2=2).copy_(has_pose)
     return out
 

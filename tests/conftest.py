@@ -1,9 +1,12 @@
 """Shared fixtures: one tiny synthetic LaMAR scene, and one full pipeline run on it, per test
 session."""
+import importlib
 from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+
+importlib.import_module("gcsa_hloc")  # before the tests load torch: its allocator's huge pages
 
 from helpers import PIPELINE_ARGS
 

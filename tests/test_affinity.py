@@ -271,3 +271,24 @@ def test_matches_fine_polygon_clipping_to_1e6(angle):
     ref = np.array([polygon_overlap(ca[i], ha[i], cb[i], hb[i], angle) for i in range(40)])
     assert (ref > 0.05).sum() >= 5  # real overlaps among the random pairs
     assert np.abs(got - ref).max() < 1e-6
+
+
+def test_degenerate_pairs_take_the_right_branch_in_both_dtypes():
+    """Pairs that hit the kernel's selects by arithmetic exactly: coincident apexes, an edge of
+    b along an edge line of a (parallel on, beyond and inside it), apexes on the other's edge
+    line (a forbidden arc of exactly pi); float64 against extrapolated polygons, float32 close."""
+    q = math.pi / 4
+    cases = [([0, 0], 0.0), ([0, 0], math.pi / 2), ([0, 0], -math.pi / 2), ([3, 3], 0.0),
+             ([3, 3], math.pi / 2), ([3, -3], 0.0), ([0, 4], 0.0), ([4, 0], 0.0), ([0, -4], 0.0),
+             ([-3, -3], q), ([5, 5], math.pi), ([6, 0], math.pi), ([10, 0], math.pi),
+             ([2, 0], q), ([7, 7], -3 * q), ([0, 0], math.pi)]
+    ca, ha = np.zeros((len(cases), 2)), np.zeros(len(cases))
+    cb = np.array([c for c, _ in cases], np.float64)
+    hb = np.array([h for _, h in cases])
+    ref = np.array([polygon_overlap(ca[i], ha[i], cb[i], hb[i], math.pi / 2) for i in range(len(cases))])
+    args = [torch.tensor(v) for v in (ca, ha, cb, hb)]
+    got = sector_overlap(*args, 10.0).numpy()
+    assert np.isfinite(got).all() and np.abs(got - ref).max() < 1e-6
+    assert (ref > 0.05).sum() >= 6 and (ref < 1e-9).sum() >= 3  # overlaps and disjoint pairs
+    got32 = sector_overlap(*args, 10.0, dtype=torch.float32).numpy()
+    assert np.isfinite(got32).all() and np.abs(got32 - ref).max() < 1e-4

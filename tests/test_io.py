@@ -247,3 +247,44 @@ def test_matches_flat_equal_read_matches_pair_by_pair(tmp_path):
     assert (owner == 4).sum() == 0
     with pytest.raises(FormatError, match=r"Pair \(q/x.jpg, db/y.jpg\) .* lacks"):
         io.read_matches_flat(path, [("q/x.jpg", "db/y.jpg")])
+
+
+def test_appender_writes_what_h5py_create_dataset_writes(tmp_path):
+    """The appender's low-level writes give the datasets, types, name encodings and creation
+    properties that h5py's create_group / create_dataset give (what hloc then reads)."""
+    rng = np.random.default_rng(0)
+    items = {"q/a.jpg/map/b.jpg": {"matches0": rng.integers(-1, 9, 30).astype(np.int16),
+                                   "matching_scores0": rng.random(30).astype(np.float16)},
+             "img/é.jpg": {"keypoints": rng.random((5, 2)).astype(np.float32),
+                           "image_size": np.array([640, 480]), "flag": np.array([True, False]),
+                           "empty": np.zeros((0, 2), np.float32), "scalar": np.float64(3.5)}}
+    ours = tmp_path / "ours.h5"
+    with io.H5Appender(ours, ["keypoints"]) as out:
+        for name, datasets in items.items():
+            out.add(name, datasets, {"keypoints": {"uncertainty": 0.5}})
+    with h5py.File(tmp_path / "h5py.h5", "w") as fd:
+        for name, datasets in items.items():
+            group = fd.create_group(name)
+            for key, value in datasets.items():
+                group.create_dataset(key, data=value)
+        fd["img/é.jpg/keypoints"].attrs["uncertainty"] = 0.5
+
+    def entries(fd):
+        found = {}
+        fd.visititems(lambda name, obj: found.__setitem__(name, obj))
+        return found
+
+    with h5py.File(ours) as a, h5py.File(tmp_path / "h5py.h5") as b:
+        got, want = entries(a), entries(b)
+        assert list(got) == list(want) and len(want) == 13
+        for name, obj in want.items():
+            assert a.id.links.get_info(name.encode()).cset == b.id.links.get_info(name.encode()).cset
+            if isinstance(obj, h5py.Dataset):
+                mine = got[name]
+                assert mine.id.get_type() == obj.id.get_type() and mine.shape == obj.shape
+                assert np.array_equal(mine[()], obj[()]) and dict(mine.attrs) == dict(obj.attrs)
+                p, q = mine.id.get_create_plist(), obj.id.get_create_plist()
+                for prop in ("get_fill_time", "get_obj_track_times", "get_layout", "get_alloc_time"):
+                    assert getattr(p, prop)() == getattr(q, prop)(), (name, prop)
+            else:
+                assert isinstance(got[name], h5py.Group)

@@ -197,3 +197,22 @@ def test_spread_items_raises_the_error_of_an_item():
         with pytest.raises(ValueError, match="item 3"):
             next(outputs)
         assert torch.get_num_threads() == 2
+
+
+
+@pytest.mark.parametrize("module", ["gcsa_hloc", "pipelines"])
+@pytest.mark.parametrize("preset, expected", [(None, "1"), ("0", "0")])
+def test_importing_the_package_first_turns_torch_huge_pages_on(module, preset, expected):
+    """gcsa_hloc (and `pipelines`, which imports it first) set THP_MEM_ALLOC_ENABLE, which torch's
+    CPU allocator reads when torch loads, unless the user set it."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"}
+    if preset is not None:
+        env["THP_MEM_ALLOC_ENABLE"] = preset
+    code = f"import os, {module}; print(os.environ.get('THP_MEM_ALLOC_ENABLE'))"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == expected

@@ -29,6 +29,16 @@ _PAIR_CHUNK = 16384
 # Signs of the ends (hi, lo) of the 4 arc pieces of `_arc_pieces`: the allowed arc, minus the
 # two cut arcs, plus their intersection (inclusion-exclusion).
 _END_SIGNS = (1.0, -1.0, -1.0, -1.0, 1.0, 1.0, 1.0, -1.0)
+_PI = torch.tensor(math.pi, dtype=torch.float64)
+
+
+def _select_scales(dtype: torch.dtype) -> tuple[float, float, float]:
+    """(tiny, huge, below_ulp) of `dtype` for selects by arithmetic (a mask costs ~5x an
+    arithmetic op on the CPU): huge times any non-zero difference here is beyond every bound,
+    tiny makes an exact zero non-zero and leaves any other value as it is, below_ulp is less
+    than an ulp of pi / 2."""
+    info = torch.finfo(dtype)
+    return info.tiny, 1 / info.tiny, info.eps / 16
 
 
 def _wrap(angle: Tensor) -> Tensor:
@@ -59,12 +69,14 @@ def _arc_pieces(h: float, allowed_c: Tensor, allowed_half: Tensor, forbid_c: Ten
     hi = torch.maximum((allowed_c + allowed_half).clamp(max=h), lo)
     mid = (0.5 * (lo + hi))[..., None, :]
     near = mid + _wrap(forbid_c - mid)  # nearest copy of each forbidden centre
-    wide = forbid_half > math.pi / 2
-    kept_c = near - torch.copysign(torch.full_like(near, math.pi), near - mid)  # complement
-    kept_half = (math.pi - forbid_half).masked_fill_(~wide, 2 * math.pi)  # 2 pi: no constraint
+    kept_c = near - torch.copysign(_PI.to(near), near - mid)  # complement
+    # huge for an arc up to pi wide (exactly pi too), -huge beyond: `_select_scales`
+    _, huge, below_ulp = _select_scales(forbid_half.dtype)
+    narrow = ((math.pi / 2 - forbid_half) + below_ulp) * huge
+    kept_half = torch.maximum(math.pi - forbid_half, narrow)  # huge: no constraint
     lo = torch.maximum(lo, _pairwise(kept_c - kept_half, torch.maximum))
     hi = torch.maximum(torch.minimum(hi, _pairwise(kept_c + kept_half, torch.minimum)), lo)
-    cut_half = forbid_half.masked_fill(wide, -math.pi)  # negative: an empty cut
+    cut_half = torch.minimum(forbid_half, narrow).clamp_(min=-math.pi)  # negative: no cut
     cut_lo = torch.maximum(lo[..., None, :], near - cut_half)
     cut_hi = torch.maximum(torch.minimum(hi[..., None, :], near + cut_half), cut_lo)
     both_lo = _pairwise(cut_lo, torch.maximum)
@@ -123,11 +135,16 @@ def _overlap_in_frame_of_a(
     root = (we * we - d2 + r * r).clamp(min=0).sqrt()
     t0, t1 = (-we - root).clamp(min=0), (root - we).clamp(max=r)
     ne = ex[:, None] * na_x + ey[:, None] * na_y  # (edge, line, P)
-    bound = -c_a / ne
-    t1 = torch.minimum(t1, _pairwise(bound.masked_fill(ne <= 0, math.inf), torch.minimum))
-    t0 = torch.maximum(t0, _pairwise(bound.masked_fill(ne >= 0, -math.inf), torch.maximum))
-    outside = _pairwise((ne == 0) & (c_a > 0), torch.logical_or)  # parallel to a's line, beyond
-    length = (t1 - t0).clamp(min=0).masked_fill_(outside, 0.0)
+    # c_a + t ne <= 0: t <= bound where ne > 0, t >= bound where ne < 0, selected by the sign
+    # of -ne * huge (`_select_scales`). Parallel (ne = +0, + tiny): bound -huge (beyond the line:
+    # empty) or +huge (inside); an edge along the line itself comes out empty, and its cross
+    # product below is 0 anyway.
+    tiny, huge, _ = _select_scales(wx.dtype)
+    ne = ne + tiny
+    bound, side = -c_a / ne, ne * -huge
+    t1 = torch.minimum(t1, _pairwise(torch.maximum(bound, side), torch.minimum))
+    t0 = torch.maximum(t0, _pairwise(torch.minimum(bound, side), torch.maximum))
+    length = (t1 - t0).clamp(min=0)
     cross = (wx * ey - wy * ex) * length
     area = area + (cross[0] - cross[1]) / 2
     return (area / (h * r * r)).clamp(0.0, 1.0)
@@ -151,19 +168,21 @@ def _separated(wx: Tensor, wy: Tensor, cg: Tensor, sg: Tensor, r: float, h: floa
     ch, sh = math.cos(h), math.sin(h)
     offset, rc = _enclosing_circle(r, 2 * h)
     cx, cy = wx + offset * (cg - 1), wy + offset * sg  # b's circle centre minus a's
-    apart = (wx * wx + wy * wy > 4 * r * r) | (cx * cx + cy * cy > 4 * rc * rc)
+    # each test as a value > 0 when it separates, one comparison of their maximum
+    apart = torch.maximum(wx * wx + wy * wy - 4 * r * r, cx * cx + cy * cy - 4 * rc * rc)
     n_x, n_y = torch.tensor([[-sh], [-sh]], **kw), torch.tensor([[ch], [-ch]], **kw)  # n . x = 0
     # b beyond a's line: n . w + r min over b's arc of n . u (its ends, or -1 where the arc
     # holds -n) > 0; a beyond b's line likewise with b's normals (n rotated by gamma).
     ends = torch.minimum((cg * ch + sg * sh) * n_x + (sg * ch - cg * sh) * n_y,
                          (cg * ch - sg * sh) * n_x + (sg * ch + cg * sh) * n_y)
     reach = torch.where(-(n_x * cg + n_y * sg) >= ch, -1.0, ends).clamp(max=0)
-    beyond_a = n_x * wx + n_y * wy + r * reach > 0
+    beyond_a = n_x * wx + n_y * wy + r * reach
     b_x, b_y = cg * n_x - sg * n_y, sg * n_x + cg * n_y
     ends = torch.minimum(b_x * ch + b_y * sh, b_x * ch - b_y * sh)
     reach = torch.where(-b_x >= ch, -1.0, ends).clamp(max=0)
-    beyond_b = -(b_x * wx + b_y * wy) + r * reach > 0
-    return apart | (beyond_a | beyond_b).any(0)
+    beyond_b = r * reach - (b_x * wx + b_y * wy)
+    beyond = torch.maximum(_pairwise(beyond_a, torch.maximum), _pairwise(beyond_b, torch.maximum))
+    return torch.maximum(apart, beyond) > 0
 
 
 def _overlap_of_pairs(wx: Tensor, wy: Tensor, gamma: Tensor, r: float, h: float) -> Tensor:
@@ -175,7 +194,8 @@ def _overlap_of_pairs(wx: Tensor, wy: Tensor, gamma: Tensor, r: float, h: float)
         out = torch.zeros_like(x)
         todo = torch.nonzero(~_separated(x, y, cg, sg, r, h)).flatten()
         if len(todo):
-            out[todo] = _overlap_in_frame_of_a(x[todo], y[todo], g[todo], cg[todo], sg[todo], r, h)
+            x, y, g, cg, sg = (v.index_select(0, todo) for v in (x, y, g, cg, sg))
+            out.index_copy_(0, todo, _overlap_in_frame_of_a(x, y, g, cg, sg, r, h))
         return out
 
     if len(wx) == 0:
@@ -236,15 +256,19 @@ def fov_may_overlap(
     ha = _effective_headings(heading_a, mirror_defect)
     hb = _effective_headings(heading_b, mirror_defect)
     offset, rc = _enclosing_circle(radius, angle)
-    dx, dy = pb[..., 0] - pa[..., 0], pb[..., 1] - pa[..., 1]
     reach = radius if early_out_defect else 2 * radius
-    near = dx * dx + dy * dy <= reach * reach * (1 + 1e-4)
-    cx = dx + offset * (torch.cos(hb) - torch.cos(ha))
-    cy = dy + offset * (torch.sin(hb) - torch.sin(ha))
-    near &= cx * cx + cy * cy <= 4 * rc * rc * (1 + 1e-4)
+    # Apexes and circle centres per camera, before broadcasting; then each test as a ratio to
+    # its limit, one comparison of their maximum (comparisons cost ~2 arithmetic ops on the CPU).
+    ax, ay, bx, by = pa[..., 0], pa[..., 1], pb[..., 0], pb[..., 1]
+    dx, dy = bx - ax, by - ay
+    cx = (bx + offset * torch.cos(hb)) - (ax + offset * torch.cos(ha))
+    cy = (by + offset * torch.sin(hb)) - (ay + offset * torch.sin(ha))
+    worst = torch.maximum(torch.addcmul(dx * dx, dy, dy) * (1 / (reach * reach * (1 + 1e-4))),
+                          torch.addcmul(cx * cx, cy, cy) * (1 / (4 * rc * rc * (1 + 1e-4))))
     if max_dz is not None:
-        near &= (pa[..., 2] - pb[..., 2]).abs() <= max_dz * (1 + 1e-4)
-    return near
+        dz = (pa[..., 2] - pb[..., 2]).abs_() * (1 / (max_dz * (1 + 1e-4)))
+        worst = torch.maximum(worst, dz)
+    return worst <= 1
 
 
 @single_threaded()  # many small element-wise ops: gcsa_hloc.threads
