@@ -19,6 +19,7 @@ import os
 ENVIRON = dict(os.environ)  # for both trees: before gcsa_hloc sets up torch's allocator here
 
 import argparse  # noqa: E402
+import shutil  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -98,11 +99,16 @@ def main() -> None:
     parser.add_argument("--images", type=int, default=48)
     parser.add_argument("--lightglue_pairs", type=int, default=120)
     args = parser.parse_args()
+    if not args.outputs.is_dir():
+        sys.exit(f"error: --outputs {args.outputs} is not a folder of a main-job run")
+    if subprocess.run(["git", "-C", str(REPO), "rev-parse", "--verify", "--quiet",
+                       f"{args.before}^{{commit}}"], capture_output=True).returncode:
+        sys.exit(f"error: --before {args.before} is not a commit of {REPO}")
     work = Path(tempfile.mkdtemp(prefix="bench-revisions-"))
     before = work / "before"
-    subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "-q", str(before),
-                    args.before], check=True)
     try:
+        subprocess.run(["git", "-C", str(REPO), "worktree", "add", "--detach", "-q", str(before),
+                        args.before], check=True)
         steps = step_argvs(args.outputs.resolve(), work, args.images, args.lightglue_pairs)
         print(f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}; before = "
               f"{args.before}, after = the working tree; median of {args.rounds} interleaved rounds")
@@ -118,9 +124,11 @@ def main() -> None:
             t0, t1 = np.median(times["before"]), np.median(times["after"])
             same = same_outputs(work / f"{name}-before-0" / output, work / f"{name}-after-0" / output)
             print(f"{name:<12}{t0:9.1f}s{t1:9.1f}s{t0 / t1:7.2f}x  {same}")
-    finally:
-        subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force", str(before)],
-                       check=True)
+    finally:  # the worktree and every output of the steps
+        if before.exists():
+            subprocess.run(["git", "-C", str(REPO), "worktree", "remove", "--force",
+                            str(before)], check=True)
+        shutil.rmtree(work)
 
 
 if __name__ == "__main__":

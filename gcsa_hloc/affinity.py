@@ -125,7 +125,7 @@ def _positional_blocks(cam_to_world: Tensor, has_pose: Tensor, conf: dict) -> Te
         values = fov_overlap_views(pos.index_select(0, i), heading.index_select(0, i),
                                    pos.index_select(0, j), heading.index_select(0, j),
                                    conf["radius"], *geometry, torch.float64).to(torch.float32)
-        mirrored = (i - i % N) * N + (j % N) * N + i % N  # b * N * N + j * N + i
+        mirrored = j * N + i % N  # (b * N + j) * N + i: the transposed entry
         out.view(-1).index_copy_(0, flat, values).index_copy_(0, mirrored, values)
     out.diagonal(dim1=1, dim2=2).copy_(has_pose)
     return out

@@ -73,6 +73,25 @@ def test_mnn_batching_does_not_change_results(permuted, tmp_path):
         np.testing.assert_array_equal(s1, s2)
 
 
+
+def test_mnn_padding_never_wins_a_match():
+    """Padded rows and columns (zero descriptors, similarity 0) must lose to every real
+    similarity, also to negative ones: each pair of a padded batch matches as it does alone."""
+    import torch
+
+    rng = np.random.default_rng(0)
+    sizes = [(5, 7), (9, 3), (4, 4)]  # pair 0 gets padded rows, pair 1 padded columns
+    d0 = [torch.tensor(np.abs(rng.normal(size=(n, 8))), dtype=torch.float32) for n, _ in sizes]
+    d1 = [-torch.tensor(np.abs(rng.normal(size=(n, 8))), dtype=torch.float32) for _, n in sizes]
+    (b0, m0), (b1, m1) = matching._pad(d0), matching._pad(d1)  # every similarity < 0
+    batched = matching.mutual_nn(b0, b1, m0, m1, None, None)
+    for i, (n0, n1) in enumerate(sizes):
+        alone = matching.mutual_nn(d0[i][None], d1[i][None], torch.ones(1, n0, dtype=torch.bool),
+                                   torch.ones(1, n1, dtype=torch.bool), None, None)
+        assert torch.equal(batched[0][i, :n0], alone[0][0]) and (alone[0][0] >= 0).any()
+        assert torch.equal(batched[1][i, :n0], alone[1][0])
+        assert (batched[0][i, n0:] == -1).all()
+
 def test_existing_pairs_are_skipped_in_either_orientation(permuted, tmp_path, monkeypatch):
     feats, pairs, _ = permuted
     out = matching.main("mnn", pairs, feats, matches=tmp_path / "m.h5")

@@ -2,8 +2,9 @@
 pairs at once (hloc-interface.md §3)."""
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import h5py
 import numpy as np
@@ -22,11 +23,13 @@ def names_to_pair_old(name0: str, name1: str) -> str:
     return names_to_pair(name0, name1, separator="_")
 
 
-def _pair_keys(name0: str, name1: str) -> list[tuple[str, bool]]:
+def _pair_keys(name0: str, name1: str) -> Iterator[tuple[str, bool]]:
     """hloc's possible keys of pair (name0, name1) and whether each is stored reversed: the
-    current ones first, then the legacy ones."""
-    return [(names_to_pair(name0, name1), False), (names_to_pair(name1, name0), True),
-            (names_to_pair_old(name0, name1), False), (names_to_pair_old(name1, name0), True)]
+    current ones first, then the legacy ones (built only when asked for)."""
+    yield names_to_pair(name0, name1), False
+    yield names_to_pair(name1, name0), True
+    yield names_to_pair_old(name0, name1), False
+    yield names_to_pair_old(name1, name0), True
 
 
 def find_pair(hfile: h5py.File, name0: str, name1: str) -> tuple[str, bool]:
@@ -83,7 +86,7 @@ def _read_pair_fast(fd: h5py.File, name0: str, name1: str
                     ) -> tuple[np.ndarray, np.ndarray] | None:
     """`read_matches` of a pair under hloc's current key (either orientation), None where it
     needs the slow path (a legacy key, a missing pair or dataset: that path names it)."""
-    for key, reverse in _pair_keys(name0, name1)[:2]:
+    for key, reverse in itertools.islice(_pair_keys(name0, name1), 2):
         matches = _read_dataset(fd, f"{key}/matches0")
         if matches is not None:
             scores = _read_dataset(fd, f"{key}/matching_scores0")
