@@ -58,11 +58,18 @@ def compare(what: str, fn: Callable, items: list, threads: int) -> None:
           f"{same(spread, reference)}")
 
 
-def main(outputs: Path, num_images: int, num_pairs: int, threads: int, seed: int = 0) -> None:
+def run_inputs(outputs: Path, num_images: int, num_pairs: int, seed: int = 0,
+               pair_files: Sequence[str] = ("*/pairs.txt",), scene_dir: Path | None = None
+               ) -> tuple[dict, torch.nn.Module, list, matching.LightGlueMatcher, list]:
+    """The default local feature conf, its extractor and `num_images` decoded images, the
+    default LightGlue matcher and the features of `num_pairs` pairs of the `pair_files` (globs
+    in `outputs/pairs`), sampled from the run in `outputs` (on `scene_dir`, or on the scene it
+    generated); SystemExit with one line if `outputs` is not one finished run."""
     feats = sorted((outputs / "features").glob("*/features.h5"))
-    pairs = sorted({p for f in sorted((outputs / "pairs").glob("*/pairs.txt"))
+    pairs = sorted({p for pattern in pair_files for f in sorted((outputs / "pairs").glob(pattern))
                     for p in read_pairs(f)})
-    scenes = sorted((outputs / "scenes").glob("*/sessions"))
+    scenes = [scene_dir / "sessions"] if scene_dir else sorted(
+        (outputs / "scenes").glob("*/sessions"))
     if len(feats) != 1 or not pairs or len(scenes) != 1:
         raise SystemExit(f"error: --outputs {outputs} is not the folder of one finished "
                          "lamar_localize run on a synthetic scene (one features file, its "
@@ -81,6 +88,11 @@ def main(outputs: Path, num_images: int, num_pairs: int, threads: int, seed: int
                                         torch.device("cpu"))
     with matching.FeatureCache(feats) as cache:
         inputs = [(cache.get(a), cache.get(b)) for a, b in pairs]
+    return conf, extractor, images, matcher, inputs
+
+
+def main(outputs: Path, num_images: int, num_pairs: int, threads: int, seed: int = 0) -> None:
+    conf, extractor, images, matcher, inputs = run_inputs(outputs, num_images, num_pairs, seed)
     print(f"{len(images)} images and {len(inputs)} pairs of {outputs}, {threads} torch threads, "
           f"median of {ROUNDS} interleaved rounds; s/item with each item on all threads "
           "(before), one item per thread (after), ratio:")
