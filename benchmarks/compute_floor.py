@@ -22,6 +22,7 @@ from typing import Callable
 import numpy as np
 import torch
 from item_threads import run_inputs
+from step_revisions import one
 
 from gcsa_hloc import features, matching
 from gcsa_hloc.io import list_h5_names
@@ -72,14 +73,9 @@ def gflops(m: int, k: int, n: int, repeat: int, rounds: int = 3) -> float:
 
 def run_counts(outputs: Path) -> tuple[int, int]:
     """(images in the run's features file, pairs in its LightGlue matches file)."""
-    feats = sorted((outputs / "features").glob("*/features.h5"))
-    lightglue = sorted(p for p in (outputs / "matches").glob("*/matches.h5")
-                       if "lightglue" in p.parent.name)
-    if len(feats) != 1 or len(lightglue) != 1:
-        raise SystemExit(f"error: --outputs {outputs} holds {len(feats)} features and "
-                         f"{len(lightglue)} LightGlue matches files, not one of each: not the "
-                         "folder of one finished lamar_localize run.")
-    return len(list_h5_names(feats[0])), len(list_h5_names(lightglue[0]))
+    features, lightglue = (one(outputs, p) for p in ("features/*/features.h5",
+                                                     "matches/*lightglue*/matches.h5"))
+    return len(list_h5_names(features)), len(list_h5_names(lightglue))
 
 
 def main(outputs: Path, num_images: int, num_pairs: int, scene_dir: Path | None = None) -> None:
