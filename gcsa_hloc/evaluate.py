@@ -9,7 +9,9 @@ LaMAR: rotation angle of T_est^-1 T_gt and camera-centre distance, recall at (1 
 `python -m gcsa_hloc.evaluate` runs every re-ranker on a labelled split (ground-truth .npz of
 `gcsa_hloc.ground_truth`, global descriptors, optional side information and checkpoints), prints
 the paper-style table and writes it as JSON and as a PNG bar chart. Metrics are fractions in
-[0, 1]; the table and the chart show percentages. With `--results RESULTS --poses_gt GT` it
+[0, 1]; the table and the chart show percentages, each metric with its 95 % bootstrap interval
+(`gcsa_hloc.intervals`; the cameras of a rig frame resampled together where the LaMAR image
+names tell the frame, see `frame_units`). With `--results RESULTS --poses_gt GT` it
 evaluates poses instead: an hloc results file against ground truth in the same format (e.g.
 `queries/queries_gt.txt` of `gcsa_hloc.hloc_export`). A results file without any pose is
 refused there (an empty file is what a hand-emptied or truncated file looks like; were it a
@@ -32,6 +34,7 @@ from . import logger, report
 from .backends import resolve_device
 from .errors import UnknownNameError, UserError, command, existing_file, output_file, positive
 from .geometry import rotation_error_deg
+from .intervals import mean_interval
 from .io import read_results
 from .labels import Split, Table, load_table
 from .model import read_checkpoint
@@ -43,18 +46,9 @@ METRIC_NAMES = tuple(f"mAP@{k}" for k in MAP_KS) + tuple(f"Recall@{k}" for k in 
 POSE_THRESHOLDS = {"1deg_10cm": (1.0, 0.1), "5deg_1m": (5.0, 1.0)}  # name: (deg, m)
 
 
-def retrieval_metrics(
-    labels: np.ndarray | torch.Tensor,
-    num_pos: np.ndarray | torch.Tensor | None = None,
-    map_ks: Sequence[int] = MAP_KS,
-    recall_ks: Sequence[int] = RECALL_KS,
-) -> dict[str, float]:
-    """mAP@k and Recall@k of relevance `labels` (Q, N) given in ranked order.
-
-    `num_pos` (Q,) is the number of relevant images in the whole database (defaults to the
-    relevant ones among the N); queries with none are excluded, their count is returned as
-    "num_queries". Ranks beyond N count as irrelevant.
-    """
+def _per_query(labels: np.ndarray | torch.Tensor, num_pos: np.ndarray | torch.Tensor | None,
+               map_ks: Sequence[int], recall_ks: Sequence[int]
+               ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     labels = torch.as_tensor(labels).bool()
     if labels.dim() != 2:
         raise ValueError(f"labels must be (Q, N), got shape {tuple(labels.shape)}.")
@@ -71,19 +65,66 @@ def retrieval_metrics(
         )
     keep = num_pos > 0
     labels, num_pos = labels[keep].double(), num_pos[keep].double()
-    out: dict[str, float] = {"num_queries": int(keep.sum())}
     kmax = max([*map_ks, *recall_ks])
     if labels.shape[1] < kmax:  # ranks beyond the list are irrelevant
         labels = torch.nn.functional.pad(labels, (0, kmax - labels.shape[1]))
     ranks = torch.arange(1, labels.shape[1] + 1, dtype=torch.float64)
     prec_rel = labels.cumsum(1) / ranks * labels  # P(i) rel(i)
-    empty = len(labels) == 0
-    for k in map_ks:
-        ap = prec_rel[:, :k].sum(1) / num_pos.clamp(max=k)
-        out[f"mAP@{k}"] = float("nan") if empty else float(ap.mean())
-    for k in recall_ks:
-        out[f"Recall@{k}"] = float("nan") if empty else float(labels[:, :k].any(1).double().mean())
-    return out
+    values = {f"mAP@{k}": prec_rel[:, :k].sum(1) / num_pos.clamp(max=k) for k in map_ks}
+    values.update({f"Recall@{k}": labels[:, :k].any(1).double() for k in recall_ks})
+    return keep, values
+
+
+def retrieval_metrics(
+    labels: np.ndarray | torch.Tensor,
+    num_pos: np.ndarray | torch.Tensor | None = None,
+    map_ks: Sequence[int] = MAP_KS,
+    recall_ks: Sequence[int] = RECALL_KS,
+) -> dict[str, float]:
+    """mAP@k and Recall@k of relevance `labels` (Q, N) given in ranked order.
+
+    `num_pos` (Q,) is the number of relevant images in the whole database (defaults to the
+    relevant ones among the N); queries with none are excluded, their count is returned as
+    "num_queries". Ranks beyond N count as irrelevant.
+    """
+    keep, values = _per_query(labels, num_pos, map_ks, recall_ks)
+    return {"num_queries": int(keep.sum()),
+            **{m: float(v.mean()) if len(v) else float("nan") for m, v in values.items()}}
+
+
+def retrieval_per_query(
+    labels: np.ndarray | torch.Tensor,
+    num_pos: np.ndarray | torch.Tensor | None = None,
+    map_ks: Sequence[int] = MAP_KS,
+    recall_ks: Sequence[int] = RECALL_KS,
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The per-query values that `retrieval_metrics` averages, for bootstrap intervals: (kept
+    (Q,) bool, the queries with a relevant image; {metric: AP@k or hit@k (kept.sum(),)})."""
+    keep, values = _per_query(labels, num_pos, map_ks, recall_ks)
+    return keep.cpu().numpy(), {m: v.cpu().numpy() for m, v in values.items()}
+
+
+def retrieval_with_intervals(
+    labels: np.ndarray | torch.Tensor, num_pos: np.ndarray | torch.Tensor | None,
+    units: np.ndarray,
+) -> dict[str, Any]:
+    """`retrieval_metrics` and `<metric>_ci95` = [low, high], its 95 % bootstrap interval over
+    the queries' `units` (Q,) or (Q, F), e.g. `frame_units` of their names."""
+    keep, values = retrieval_per_query(labels, num_pos)
+    cis = {m: mean_interval(v, np.asarray(units)[keep]) for m, v in values.items()}
+    return {"num_queries": int(keep.sum()), **{m: ci.value for m, ci in cis.items()},
+            **{f"{m}_ci95": ci.bounds for m, ci in cis.items()}}
+
+
+def frame_units(names: Sequence[str]) -> np.ndarray:
+    """Bootstrap unit of each image name: its query frame `<session>/<subsession>/<timestamp>`
+    for LaMAR names (`<session>/raw_data/<subsession>/.../<timestamp>.<ext>`, so the cameras of
+    a rig frame share one), the name itself otherwise (one unit per image)."""
+    parts = [n.split("/") for n in names]
+    stems = [p[-1].rsplit(".", 1)[0] for p in parts]
+    return np.array([f"{p[0]}/{p[2]}/{stem}"
+                     if len(p) >= 4 and p[1] == "raw_data" and stem.isdigit() else n
+                     for n, p, stem in zip(names, parts, stems)])
 
 
 def pose_errors(
@@ -105,6 +146,17 @@ def pose_errors(
     return rot, trans
 
 
+def pose_successes(
+    rot_deg: np.ndarray,
+    trans_m: np.ndarray,
+    thresholds: Mapping[str, tuple[float, float]] = POSE_THRESHOLDS,
+) -> dict[str, np.ndarray]:
+    """Whether each pose has rotation error < deg and translation error < m, per threshold name
+    of `thresholds` (name -> (deg, m)): the per-query values of `pose_recall`."""
+    rot_deg, trans_m = np.asarray(rot_deg, float), np.asarray(trans_m, float)
+    return {name: (rot_deg < deg) & (trans_m < m) for name, (deg, m) in thresholds.items()}
+
+
 def pose_recall(
     rot_deg: np.ndarray,
     trans_m: np.ndarray,
@@ -112,11 +164,8 @@ def pose_recall(
 ) -> dict[str, float]:
     """Share of poses with rotation error < deg and translation error < m, per threshold name
     of `thresholds` (name -> (deg, m))."""
-    rot_deg, trans_m = np.asarray(rot_deg, float), np.asarray(trans_m, float)
-    return {
-        name: float(np.mean((rot_deg < deg) & (trans_m < m))) if len(rot_deg) else float("nan")
-        for name, (deg, m) in thresholds.items()
-    }
+    return {name: float(np.mean(ok)) if len(ok) else float("nan")
+            for name, ok in pose_successes(rot_deg, trans_m, thresholds).items()}
 
 
 def expand_rigs(poses: Mapping[tuple[int, str], np.ndarray],
@@ -129,6 +178,17 @@ def expand_rigs(poses: Mapping[tuple[int, str], np.ndarray],
         for cam, rig_from_cam in rigs.get(device, {device: np.eye(4)}).items():
             out[(ts, cam)] = np.asarray(pose, np.float64) @ rig_from_cam
     return out
+
+
+def expanded_frames(poses: Mapping[tuple[int, str], Any],
+                    rigs: Mapping[str, Mapping[str, np.ndarray]]) -> list[tuple[int, str]]:
+    """The (timestamp, rig or camera) key that each pose of `expand_rigs(poses, rigs)` comes
+    from, in its order: the errors of a rig frame's cameras share it (a bootstrap unit)."""
+    out = {}
+    for ts, device in poses:
+        for cam in rigs.get(device, {device: None}):
+            out[(ts, cam)] = (ts, device)
+    return list(out.values())
 
 
 def lamar_pose_errors(
@@ -156,31 +216,39 @@ def ranked_relevance(retrieval: Mapping[str, Sequence[str]], labels: Mapping[str
 
 
 @torch.no_grad()
+def ranked_labels(table: Table, split: Split, reranker: Any, batch_size: int = 64,
+                  label: str = "re-ranking") -> tuple[torch.Tensor, float]:
+    """Relevance (Q, N) of every query of `split` in `reranker`'s order, and the seconds the
+    re-ranker itself took (on CUDA synchronised around each batch)."""
+    orders, elapsed, n = [], 0.0, split.candidates.shape[1]
+    device = table.desc.device
+    for rows in tqdm(torch.arange(len(split.query)).split(batch_size), desc=label):
+        index = torch.cat([split.query[rows, None], split.candidates[rows]], 1)
+        desc = table.desc[index]
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        start = time.perf_counter()
+        order = reranker(desc[:, 0], desc[:, 1:], table.side, index)
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+        elapsed += time.perf_counter() - start
+        if order.shape != (len(rows), n):
+            raise ValueError(f"Re-ranker {label} returned shape {tuple(order.shape)}, "
+                             f"expected {(len(rows), n)}.")
+        orders.append(order.to(device).long())
+    return split.labels.gather(1, torch.cat(orders)).cpu(), elapsed
+
+
 def compare(
     table: Table, split: Split, rerankers: Mapping[str, Any], batch_size: int = 64
-) -> dict[str, dict[str, float]]:
-    """Retrieval metrics and time per query of each re-ranker on every query of `split`."""
+) -> dict[str, dict[str, Any]]:
+    """Retrieval metrics with their 95 % intervals (`<metric>_ci95`, the queries' frames
+    resampled: `frame_units`) and time per query of each re-ranker on every query of `split`."""
     results = {}
-    n = split.candidates.shape[1]
-    device = table.desc.device
+    units = frame_units([table.names[i] for i in split.query.tolist()])
     for label, reranker in rerankers.items():
-        orders, elapsed = [], 0.0
-        for rows in tqdm(torch.arange(len(split.query)).split(batch_size), desc=label):
-            index = torch.cat([split.query[rows, None], split.candidates[rows]], 1)
-            desc = table.desc[index]
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            start = time.perf_counter()
-            order = reranker(desc[:, 0], desc[:, 1:], table.side, index)
-            if device.type == "cuda":
-                torch.cuda.synchronize(device)
-            elapsed += time.perf_counter() - start
-            if order.shape != (len(rows), n):
-                raise ValueError(f"Re-ranker {label} returned shape {tuple(order.shape)}, "
-                                 f"expected {(len(rows), n)}.")
-            orders.append(order.to(device).long())
-        labels = split.labels.gather(1, torch.cat(orders))
-        results[label] = retrieval_metrics(labels.cpu(), split.num_pos.cpu())
+        labels, elapsed = ranked_labels(table, split, reranker, batch_size, label)
+        results[label] = retrieval_with_intervals(labels, split.num_pos.cpu(), units)
         results[label]["ms_per_query"] = 1000 * elapsed / max(len(split.query), 1)
     return results
 

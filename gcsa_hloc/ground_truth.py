@@ -489,17 +489,41 @@ def cli(argv: Sequence[str] | None = None) -> Path:
                 device=args.device)
 
 
-def split_labels(labels: Path, fit: Path, select: Path, select_fraction: float, seed: int
+def place_block(centres: np.ndarray, fraction: float, gap: float, seed: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(held, dropped) query masks of a place-disjoint split: `held` is a contiguous block of
+    `fraction` of the camera centres (N, 3) along the map's main horizontal axis, its start
+    drawn with `seed`; `dropped` the `gap` fraction on each side of it, so that no kept query
+    sees the held-out place from next door."""
+    xy = centres[:, :2] - centres[:, :2].mean(0)
+    axis = np.linalg.svd(xy, full_matrices=False)[2][0] if len(xy) > 1 else np.array([1.0, 0.0])
+    rank = np.empty(len(xy), int)
+    rank[np.argsort(xy @ axis, kind="stable")] = np.arange(len(xy))
+    count, margin = max(1, int(round(fraction * len(xy)))), int(round(gap * len(xy)))
+    start = int(np.random.default_rng(seed).integers(0, len(xy) - count + 1))
+    held = (rank >= start) & (rank < start + count)
+    dropped = ~held & (rank >= start - margin) & (rank < start + count + margin)
+    return held, dropped
+
+
+def split_labels(labels: Path, fit: Path, select: Path, select_fraction: float, seed: int,
+                 centres: Mapping[str, np.ndarray] | None = None, gap: float = 0.0
                  ) -> tuple[Path, Path]:
     """Split a labels .npz by query into a training part and a model-selection part
-    (`select_fraction` of the queries, drawn with `seed`)."""
+    (`select_fraction` of the queries, drawn with `seed`). With the query camera `centres`
+    (name -> xyz) the selected part is a place (`place_block`) and `gap` of the queries on
+    either side of it go to neither part."""
     with np.load(labels) as data:
         arrays = {k: data[k] for k in data.files}
     num = len(arrays["query_names"])
-    chosen = np.zeros(num, bool)
-    count = max(1, int(round(select_fraction * num)))
-    chosen[np.random.default_rng(seed).choice(num, count, replace=False)] = True
-    for path, rows in ((fit, ~chosen), (select, chosen)):
+    chosen, dropped = np.zeros(num, bool), np.zeros(num, bool)
+    if centres is not None:
+        xyz = np.stack([np.asarray(centres[str(q)], np.float64) for q in arrays["query_names"]])
+        chosen, dropped = place_block(xyz, select_fraction, gap, seed)
+    else:
+        count = max(1, int(round(select_fraction * num)))
+        chosen[np.random.default_rng(seed).choice(num, count, replace=False)] = True
+    for path, rows in ((fit, ~chosen & ~dropped), (select, chosen)):
         part = {k: (v[rows] if k != "db_names" and len(v) == num else v) for k, v in arrays.items()}
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fd:

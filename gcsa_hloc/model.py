@@ -45,6 +45,26 @@ CONSTRUCTOR_ARGS = (
 )
 
 
+class InputDropout(nn.Module):
+    """Dropout of the input descriptors. On the CPU its mask takes 16 random bits per entry,
+    four entries per 64-bit draw (p rounded to 1/65536): several times cheaper than torch's
+    serial Bernoulli draw on the large (batch, 1+N, D) input. On CUDA it is `F.dropout`."""
+
+    def __init__(self, p: float = 0.0):
+        super().__init__()
+        self.p = p
+
+    def forward(self, x: Tensor) -> Tensor:
+        if not self.training or self.p == 0:
+            return x
+        if x.device.type != "cpu" or x.shape[-1] % 4:
+            return F.dropout(x, self.p, True)
+        bits = torch.empty((*x.shape[:-1], x.shape[-1] // 4), dtype=torch.int64,
+                           device=x.device).random_(-2**63, None)  # the full 64-bit range
+        keep = bits.view(torch.int16).view(x.shape) >= -2**15 + round(self.p * 2**16)
+        return torch.where(keep, x, 0.0).mul_(1 / (1 - self.p))
+
+
 class AttentionalLayer(nn.Module):
     """x = x + MHA(LN(x)); x = x + MLP(LN(x)), with MLP = Linear(D, 4D), GELU, Linear(4D, D)."""
 
@@ -61,8 +81,41 @@ class AttentionalLayer(nn.Module):
         return x + self.mlp(self.mlp_norm(x))
 
 
-class GCSA(nn.Module):
-    """Re-ranks the top K of N candidates from visual and non-visual affinity features."""
+class Refiner(nn.Module):
+    """Wbar and the attentional layers: what turns affinity features into refined, L2-normalised
+    descriptors. GCSA is one; the extra members of an ensemble are more."""
+
+    def __init__(self, aff_in: int, output_dim: int, num_layers: int, num_heads: int,
+                 attn_dropout_p: float):
+        super().__init__()
+        self.build_refiner(aff_in, output_dim, num_layers, num_heads, attn_dropout_p)
+
+    def build_refiner(self, aff_in: int, output_dim: int, num_layers: int, num_heads: int,
+                      attn_dropout_p: float) -> None:
+        """Wbar and the layers (GCSA builds them after W, in the reference's order)."""
+        # Wbar is unused without layers (stage 1): not built, as in the reference checkpoints
+        self.affinity_proj = (
+            nn.Identity() if aff_in == output_dim or num_layers == 0
+            else nn.Linear(aff_in, output_dim)
+        )
+        self.layers = nn.ModuleList(
+            [AttentionalLayer(output_dim, num_heads, attn_dropout_p) for _ in range(num_layers)]
+        )
+
+    def refine(self, a: Tensor) -> Tensor:
+        """Refined descriptors (B, 1+K, out) of affinity features `a` (B, 1+K, L+1+aff_dim)."""
+        x = self.affinity_proj(a)
+        for layer in self.layers:
+            x = layer(x)
+        return F.normalize(x, dim=-1)
+
+
+class GCSA(Refiner):
+    """Re-ranks the top K of N candidates from visual and non-visual affinity features.
+
+    With `num_members` > 1 it is an ensemble: the members share the input (dropout, W and the
+    affinity features) and each refines it with its own Wbar and layers; the re-ranking scores
+    are their mean. Member 0 keeps the reference layout's names, the others are `members.*`."""
 
     def __init__(
         self,
@@ -76,29 +129,30 @@ class GCSA(nn.Module):
         aff_dim: int,
         input_dropout_p: float = 0.0,
         attn_dropout_p: float = 0.0,
+        num_members: int = 1,
     ):
-        super().__init__()
+        nn.Module.__init__(self)
         if L > K or K < 1 or L < 0:
             raise UserError(f"GCSA needs 0 <= L <= K and K >= 1, got K={K}, L={L}.")
+        if num_members < 1 or (num_members > 1 and num_layers == 0):
+            raise UserError(f"GCSA needs num_members >= 1, and one member without layers (W "
+                            f"only), got {num_members} with {num_layers} layers.")
         self.conf = dict(
             input_dim=input_dim, proj_dim=proj_dim, output_dim=output_dim, K=K, L=L,
             num_layers=num_layers, num_heads=num_heads, aff_dim=aff_dim,
             input_dropout_p=input_dropout_p, attn_dropout_p=attn_dropout_p,
+            **({"num_members": num_members} if num_members > 1 else {}),
         )
         self.K, self.L, self.input_dim, self.aff_dim = K, L, input_dim, aff_dim
-        self.input_dropout = nn.Dropout(input_dropout_p)
+        self.input_dropout = InputDropout(input_dropout_p)
         self.input_proj = (
             nn.Identity() if input_dim == proj_dim else nn.Linear(input_dim, proj_dim)
         )
         aff_in = L + 1 + aff_dim
-        # Wbar is unused without layers (stage 1): not built, as in the reference checkpoints
-        self.affinity_proj = (
-            nn.Identity() if aff_in == output_dim or num_layers == 0
-            else nn.Linear(aff_in, output_dim)
-        )
-        self.layers = nn.ModuleList(
-            [AttentionalLayer(output_dim, num_heads, attn_dropout_p) for _ in range(num_layers)]
-        )
+        self.build_refiner(aff_in, output_dim, num_layers, num_heads, attn_dropout_p)
+        self.members = nn.ModuleList(
+            [Refiner(aff_in, output_dim, num_layers, num_heads, attn_dropout_p)
+             for _ in range(num_members - 1)])
 
     @classmethod
     def csa(
@@ -151,24 +205,28 @@ class GCSA(nn.Module):
         """Refined, L2-normalised descriptors (B, 1+K, out) of the query and top K candidates.
 
         `desc` (B, 1+N, D), candidates in initial order, N >= K. With zero layers: the
-        projected descriptors (B, 1+K, D0).
+        projected descriptors (B, 1+K, D0). An ensemble: its member 0's.
         """
+        return self.member_outputs(desc, affinities)[0]
+
+    def member_outputs(self, desc: Tensor, affinities: Sequence[Tensor] = ()) -> list[Tensor]:
+        """`forward` of every member (one for a single model), the input computed once."""
         if desc.dim() != 3 or desc.shape[1] - 1 < self.K:
             raise ValueError(
                 f"Descriptors must be (B, 1+N, D) with N >= K={self.K}, got {tuple(desc.shape)}."
             )
         x = self.project(desc)
         if len(self.layers) == 0:
-            return x[:, : self.K + 1]
-        x = self.affinity_proj(self.affinity_features(x, affinities))
-        for layer in self.layers:
-            x = layer(x)
-        return F.normalize(x, dim=-1)
+            return [x[:, : self.K + 1]]
+        a = self.affinity_features(x, affinities)
+        return [self.refine(a), *(member.refine(a) for member in self.members)]
 
     def scores(self, desc: Tensor, affinities: Sequence[Tensor] = ()) -> Tensor:
-        """Cosine similarity (B, K) of each of the top K candidates with the refined query."""
-        out = self(desc, affinities)
-        return (out[:, 1:] @ out[:, :1].transpose(1, 2)).squeeze(-1)
+        """Cosine similarity (B, K) of each of the top K candidates with the refined query,
+        averaged over the members of an ensemble."""
+        scores = [(out[:, 1:] @ out[:, :1].transpose(1, 2)).squeeze(-1)
+                  for out in self.member_outputs(desc, affinities)]
+        return scores[0] if len(scores) == 1 else torch.stack(scores).mean(0)
 
     @torch.no_grad()
     def rerank(self, desc: Tensor, affinities: Sequence[Tensor] = ()) -> Tensor:
@@ -195,12 +253,26 @@ def save_checkpoint(
     if clash:
         raise ValueError(f"Extra checkpoint entries {sorted(clash)} clash with the layout.")
     ckpt.update(extra)
-    path = Path(path)
-    buffer = io.BytesIO()  # torch cannot report a failed write cleanly: write the bytes here
+    return _write(path, ckpt)
+
+
+def _write(path: Path | str, ckpt: dict[str, Any]) -> Path:
+    """torch.save `ckpt` atomically (torch cannot report a failed write cleanly: the bytes
+    are written here)."""
+    buffer = io.BytesIO()
     torch.save(ckpt, buffer)
-    with atomic_path(path) as tmp:
+    with atomic_path(Path(path)) as tmp:
         tmp.write_bytes(buffer.getbuffer())
-    return path
+    return Path(path)
+
+
+def update_checkpoint(path: Path | str, **entries: Any) -> Path:
+    """Add or replace entries of a checkpoint file (atomically), e.g. an evaluation of it."""
+    ckpt = read_checkpoint(path)
+    clash = set(entries) & {*CONSTRUCTOR_ARGS, "model", "affinity", "affinity_conf"}
+    if clash:
+        raise ValueError(f"Entries {sorted(clash)} would change the model of {path}.")
+    return _write(path, {**ckpt, **entries})
 
 
 def is_official(ckpt: dict[str, Any]) -> bool:
@@ -275,7 +347,8 @@ def load_checkpoint(
     """Build the GCSA of a checkpoint and load its weights; returns (model in eval mode, dict)."""
     ckpt = read_checkpoint(path, map_location, trusted)
     try:
-        model = GCSA(**{k: ckpt[k] for k in CONSTRUCTOR_ARGS})
+        model = GCSA(**{k: ckpt[k] for k in CONSTRUCTOR_ARGS},
+                     num_members=ckpt.get("num_members", 1))
         mismatch = _state_dict_mismatch(model, ckpt["model"])
         if mismatch:
             raise ValueError(mismatch)

@@ -58,19 +58,36 @@ def pose_label(deg: float, m: float) -> str:
     return f"{deg:g}°/" + (f"{100 * m:g}cm" if m < 1 else f"{m:g}m")
 
 
-def _percent(value: float | None) -> str:
-    return "-" if value is None else f"{value:.1f}"
+def with_interval(value: float | None, interval: Sequence[float] | None = None,
+                  sign: bool = False) -> str:
+    """A number and its interval compactly, as the value ± half the interval's width (e.g.
+    `70.8 ±9.1`); the plain value without an interval, `-` without a value."""
+    if value is None:
+        return "-"
+    text = f"{value:+.1f}" if sign else f"{value:.1f}"
+    return text if interval is None else f"{text} ±{(interval[1] - interval[0]) / 2:.1f}"
+
+
+def fit_widths(columns: Sequence[Column], rows: Sequence[Sequence[str]], pad: int = 2
+             ) -> list[Column]:
+    """`columns`, each widened to its widest cell plus `pad` spaces where that is wider."""
+    return [Column(c.title, max([c.width, *(len(r[i]) + pad for r in rows)]), c.align, c.before)
+            for i, c in enumerate(columns)]
+
+
+def _pose_columns(first: str, thresholds: Mapping[str, tuple[float, float]]) -> list[Column]:
+    pose = [f"{top} {pose_label(*thresholds[th])}" for top in TOPS for th in thresholds]
+    return [Column(first, 13, "<"), Column("device", 10, "<"), Column("#q", 5),
+            *(Column(title, len(title) + 2) for title in pose), Column("mAP@10", 9),
+            Column("R@10", 8)]
 
 
 def localization_table(results: dict, thresholds: Mapping[str, tuple[float, float]]) -> str:
     """Paper-style text table of a `pipelines.lamar_localize` results dict: per re-ranker and
     device, top 1 / top 10 recall at `thresholds` (name -> (deg, m), as the results are keyed)
     and the retrieval metrics of that device's queries; a pooled `all` row of retrieval metrics
-    per re-ranker."""
-    pose = [f"{top} {pose_label(*thresholds[th])}" for top in TOPS for th in thresholds]
-    columns = [Column("re-ranker", 13, "<"), Column("device", 10, "<"), Column("#q", 5),
-               *(Column(title, len(title) + 2) for title in pose), Column("mAP@10", 9),
-               Column("R@10", 8)]
+    per re-ranker. Cells show their 95 % interval as ± where the results hold one, and the
+    paired differences to `none` follow in a table of their own."""
     rows = []
     for name, res in results["rerankers"].items():
         retrieval = res.get("retrieval") or {}
@@ -79,26 +96,54 @@ def localization_table(results: dict, thresholds: Mapping[str, tuple[float, floa
             per_device["all"] = {"num_queries": None}
         for device, loc in per_device.items():
             r = retrieval.get(device, {})
-            cells = [loc.get(top, {}).get(th) for top in TOPS for th in thresholds]
+            cells = [with_interval(loc.get(top, {}).get(th), loc.get(f"{top}_ci95", {}).get(th))
+                     for top in TOPS for th in thresholds]
             count = "-" if loc["num_queries"] is None else str(loc["num_queries"])
-            rows.append([name, device, count, *map(_percent, cells), _percent(r.get("map@10")),
-                         _percent(r.get("recall@10"))])
+            rows.append([name, device, count, *cells,
+                         *(with_interval(r.get(m), r.get(f"{m}_ci95"))
+                           for m in ("map@10", "recall@10"))])
     counting = COUNTING.get(results.get("pose_counting"))
     notes = [f"#q, recall: {counting}.",
              "mAP@10, R@10: the query_val images with a relevant map image; all = pooled."
              ] if counting else []
-    return format_table(columns, rows, notes)
+    if any("±" in cell for row in rows for cell in row):
+        notes.append("±: half the 95 % bootstrap interval (query frames resampled, the cameras "
+                     "of a rig frame together).")
+    table = format_table(fit_widths(_pose_columns("re-ranker", thresholds), rows), rows, notes)
+    differences = differences_table(results, thresholds)
+    return table if differences is None else f"{table}\n\n{differences}"
+
+
+def differences_table(results: dict, thresholds: Mapping[str, tuple[float, float]]
+                      ) -> str | None:
+    """Each re-ranker's paired difference to `none` (`minus_none` of the results) with its
+    95 % interval as ±, in points, per device; None when the results hold none."""
+    rows = []
+    for name, res in results["rerankers"].items():
+        for device, diff in res.get("minus_none", {}).items():
+            cells = [diff.get(top, {}).get(th) for top in TOPS for th in thresholds]
+            cells += [diff.get(m) for m in ("map@10", "recall@10")]
+            count = res["localization"].get(device, {}).get("num_queries", "-")
+            rows.append([f"{name} - none", device, str(count),
+                         *(with_interval(c["value"], c["ci95"], sign=True) if c else "-"
+                           for c in cells)])
+    if not rows:
+        return None
+    note = "Paired differences (same query frames resampled for both), 95 % interval as ±."
+    return format_table(fit_widths(_pose_columns("difference", thresholds), rows), rows, [note])
 
 
 def retrieval_table(results: Mapping[str, Mapping[str, float]], metrics: Sequence[str]) -> str:
-    """The paper's re-ranker comparison: `metrics` (fractions) in percent and the time per
-    query, one row per method."""
+    """The paper's re-ranker comparison: `metrics` (fractions) in percent, with their 95 %
+    interval as ± where the results hold one (`<metric>_ci95`), and the time per query, one
+    row per method."""
     width = max([len("Method"), *map(len, results)])
-    columns = [Column("Method", width, "<"),
-               *(Column(m, 9, before=" | " if i == 0 else " ") for i, m in enumerate(metrics)),
-               Column("ms/query", 8, before=" | ")]
-    rows = [[label, *(f"{100 * m[k]:.1f}" for k in metrics),
+    rows = [[label, *(with_interval(100 * m[k], [100 * v for v in m[f"{k}_ci95"]]
+                                    if f"{k}_ci95" in m else None) for k in metrics),
              f"{m.get('ms_per_query', float('nan')):.2f}"] for label, m in results.items()]
+    cells = [Column(m, 9, before=" | " if i == 0 else " ") for i, m in enumerate(metrics)]
+    columns = [Column("Method", width, "<"), *fit_widths(cells, [r[1:-1] for r in rows], pad=1),
+               Column("ms/query", 8, before=" | ")]
     return format_table(columns, rows)
 
 

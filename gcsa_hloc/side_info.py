@@ -228,6 +228,7 @@ def main(
     db_model: Path | None = None,
     window_s: float = 10.0,
     query_poses: str = "none",
+    shuffle_query_radio: int | None = None,
 ) -> Path:
     """Write the side-information file of a LaMAR capture and/or a COLMAP database model.
 
@@ -235,6 +236,8 @@ def main(
     sessions give their queries.txt images, radio from past measurements only, and a pose only
     if `query_poses` is "prior" (trajectories.txt, e.g. a known prior in the world frame) or
     "gt" (oracle, validation ground truth). `db_model` adds or replaces database poses.
+    `shuffle_query_radio` (a seed) is a negative control: the query images' radio descriptors
+    are permuted among them, so radio says nothing about where a query is.
     """
     if scene_dir is None and db_model is None:
         raise UserError("Give a LaMAR scene (--scene_dir) and/or a COLMAP model (--db_model).")
@@ -284,6 +287,9 @@ def main(
             entry.update(_camera_entry(rec.cameras[image.camera_id]))
             entry.update(pose_entry(T))
         logger.info("Side info: %d database poses from %s.", rec.num_reg_images(), db_model)
+    if shuffle_query_radio is not None:
+        shuffle_radio(entries, [n for s in loaded if s.is_query for n in
+                                (r.name for r in s.query_images())], shuffle_query_radio)
     write_side_info(output, entries, vocabulary, window_s)
     logger.info("Wrote side information of %d images (%d radio sources) to %s.",
                 len(entries), len(vocabulary), output)
@@ -365,6 +371,16 @@ def load_side_info(path: Path | str, names: Sequence[str]) -> SideInfo:
 
 
 @command
+def shuffle_radio(entries: dict[str, dict], names: Sequence[str], seed: int) -> None:
+    """Permute the radio descriptors of the images `names` among them (seeded), in place."""
+    order = np.random.default_rng(seed).permutation(len(names))
+    radios = [entries[names[i]]["radio"] for i in order]
+    for name, radio in zip(names, radios):
+        entries[name]["radio"] = radio
+    logger.warning("Negative control: the radio of %d query images permuted among them.",
+                   len(names))
+
+
 def cli(argv: Sequence[str] | None = None) -> None:
     """Command line entry point; bad input exits non-zero with one message, no output file."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -374,8 +390,11 @@ def cli(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--db_model", type=Path, help="COLMAP model with database poses")
     parser.add_argument("--window_s", type=float, default=10.0)
     parser.add_argument("--query_poses", choices=QUERY_POSES, default="none")
+    parser.add_argument("--shuffle_query_radio", type=int, metavar="SEED",
+                        help="negative control: permute the query images' radio among them")
     args = parser.parse_args(argv)
-    main(args.scene_dir, args.output, args.sessions, args.db_model, args.window_s, args.query_poses)
+    main(args.scene_dir, args.output, args.sessions, args.db_model, args.window_s, args.query_poses,
+         args.shuffle_query_radio)
 
 
 if __name__ == "__main__":

@@ -118,13 +118,15 @@ class Objective(nn.Module):
         self.num_bins, self.self_positive = num_bins, self_positive
 
     def forward(self, desc: Tensor, affinities: list[Tensor], labels: Tensor) -> Tensor:
-        out = self.model(desc, affinities)
         if self.csa is not None:
+            out = self.model(desc, affinities)
             with torch.no_grad():
                 target = self.model.affinity_features(self.model.project(desc), affinities)
             return self.csa(out, target, labels)
-        scores = (out[:, 1:] @ out[:, :1].transpose(1, 2)).squeeze(-1)
-        return ap_loss(scores, labels, self.num_bins, self.self_positive)
+        losses = [ap_loss((x[:, 1:] @ x[:, :1].transpose(1, 2)).squeeze(-1), labels,
+                          self.num_bins, self.self_positive)
+                  for x in self.model.member_outputs(desc, affinities)]
+        return losses[0] if len(losses) == 1 else torch.stack(losses).mean()
 
 
 def make_loader(rows: Tensor, batch_size: int, d: Dist, seed: int) -> DataLoader:
@@ -269,19 +271,20 @@ def run_stage(run: Training, stage: Stage, objective: Objective, out_dir: Path, 
             total += loss.detach()
             steps += 1
         scheduler.step()
+        # with average_epochs only the averaged epochs are validated: no epoch is selected
+        validated = not conf.average_epochs or epoch >= stage.epochs - conf.average_epochs
         if d.rank == 0:
             metrics = validate(model, run.table, run.val, affinities, conf.val_batch_size,
-                               run.conf.affinity_conf)
+                               run.conf.affinity_conf) if validated else {}
             entry = {"epoch": epoch + 1, "loss": float(total) / max(steps, 1), **metrics}
             history.append(entry)
-            logger.info(
-                f"{name} epoch {epoch + 1}/{stage.epochs}: loss {entry['loss']:.4f}, "
-                f"val mAP@10 {100 * metrics['mAP@10']:.2f}"
-            )
-            info = dict(extra, epoch=epoch + 1, val_map10=metrics["mAP@10"], val_metrics=metrics)
+            logger.info(f"{name} epoch {epoch + 1}/{stage.epochs}: loss {entry['loss']:.4f}"
+                        + (f", val mAP@10 {100 * metrics['mAP@10']:.2f}" if metrics else ""))
+            info = dict(extra, epoch=epoch + 1, val_map10=metrics.get("mAP@10"),
+                        val_metrics=metrics)
             epoch_path = out_dir / f"epoch_{epoch + 1:03d}.pt"
             save_checkpoint(epoch_path, model, affinities, **info)
-            if metrics["mAP@10"] > best:
+            if metrics and metrics["mAP@10"] > best:
                 best, best_epoch = metrics["mAP@10"], epoch + 1
                 _copy(epoch_path, best_path)
             save_checkpoint(
@@ -289,11 +292,32 @@ def run_stage(run: Training, stage: Stage, objective: Objective, out_dir: Path, 
                 best_val_map10=best, best_epoch=best_epoch, objective=objective.state_dict(),
                 optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(),
             )
+    if d.rank == 0 and conf.average_epochs:
+        best_path = average_epochs(run, stage, model, out_dir, extra)
+    elif d.rank == 0:
+        logger.info(f"{name}: best val mAP@10 {100 * best:.2f} (epoch {best_epoch}), {best_path}")
     if d.world > 1:
         dist.barrier()
-    if d.rank == 0:
-        logger.info(f"{name}: best val mAP@10 {100 * best:.2f} (epoch {best_epoch}), {best_path}")
     return best_path
+
+
+def average_epochs(run: Training, stage: Stage, model: GCSA, out_dir: Path, extra: dict) -> Path:
+    """out_dir/averaged.pt: the mean of the weights of the stage's last `average_epochs` epoch
+    checkpoints, validated; retraining then lands on a model of the same quality where the
+    best single epoch of a noisy validation curve varies from seed to seed."""
+    k = min(run.conf.runtime.average_epochs, stage.epochs)
+    epochs = range(stage.epochs - k + 1, stage.epochs + 1)
+    states = [read_checkpoint(out_dir / f"epoch_{e:03d}.pt")["model"] for e in epochs]
+    model.load_state_dict({key: (sum(s[key].double() for s in states) / k).to(value.dtype)
+                           for key, value in states[0].items()})
+    metrics = validate(model, run.table, run.val, stage.affinities,
+                       run.conf.runtime.val_batch_size, run.conf.affinity_conf)
+    path = save_checkpoint(out_dir / "averaged.pt", model, stage.affinities, **extra,
+                           epoch=stage.epochs, averaged_epochs=list(epochs),
+                           val_map10=metrics["mAP@10"], val_metrics=metrics)
+    logger.info(f"{stage.name}: mean of epochs {epochs[0]}-{epochs[-1]}, val mAP@10 "
+                f"{100 * metrics['mAP@10']:.2f}, {path}")
+    return path
 
 
 def train_csa(run: Training, input_dim: int, output: Path) -> Path:
@@ -332,7 +356,8 @@ def train_gcsa(run: Training, input_dim: int, output: Path, stage1_checkpoint: P
     affinities = run.conf.affinities
     model = GCSA(input_dim, proj_dim, s2.output_dim, K=s2.K, L=s2.L, num_layers=s2.num_layers,
                  num_heads=s2.num_heads, aff_dim=affinity_dim(affinities, s2.L),
-                 input_dropout_p=s2.input_dropout, attn_dropout_p=s2.attn_dropout)
+                 input_dropout_p=s2.input_dropout, attn_dropout_p=s2.attn_dropout,
+                 num_members=s2.ensemble)
     model.load_state_dict(w_state, strict=False)
     model.input_proj.requires_grad_(False)
     stage2 = Stage("stage2", affinities, s2.weight_decay, s2.epochs, s2.radio_dropout,

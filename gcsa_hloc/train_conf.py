@@ -27,9 +27,13 @@ _PAPER = dict(
     K=127, L=127, output_dim=512, num_heads=8, num_layers=1,
     input_dropout=0.7, attn_dropout=0.7, radio_dropout=0.7, weight_decay=1e-4, epochs=10,
     query_radio_dropout=0.0,  # ours: P(a training query loses all its radio), 0 in the paper
+    ensemble=1,  # ours: members of stage 2 (shared input, own Wbar and layers, mean scores)
     # both stages
     lr=1e-4, lr_decay=0.9, batch_size=32, num_bins=20, self_positive=True, amp=True, seed=0,
     val_batch_size=256,
+    # ours: the final model of a stage is the mean of the weights of its last `average_epochs`
+    # epochs (at most all of them; 0: the epoch of best validation mAP@10, the paper's rule)
+    average_epochs=0,
     # CSA baseline (--method csa): CSA's temperature and loss weight
     csa_temperature=2.0, csa_alpha=0.5,
 )
@@ -49,7 +53,19 @@ CONFS: dict[str, dict[str, Any]] = {
         **_PAPER, "proj_dim": None, "K1": 64, "epochs1": 6,
         "K": 63, "L": 63, "output_dim": 128, "num_heads": 4,
         "input_dropout": 0.2, "attn_dropout": 0.2, "radio_dropout": 0.3, "weight_decay": 0.05,
-        "query_radio_dropout": 0.15, "epochs": 12, "lr": 1e-3, "amp": False,
+        "query_radio_dropout": 0.15, "epochs": 14, "lr": 1e-3, "amp": False,
+        # an ensemble of 3, each member the mean of its epochs 12-14: retraining gives a model
+        # of the same quality (docs/training-stability.md)
+        "average_epochs": 3, "ensemble": 3,
+    },
+    # maps of under ~100 images (the tiny preset: 27 training queries) on the CPU: the cpu conf
+    # with small batches and enough epochs to converge, still seconds
+    "small": {
+        **_PAPER, "proj_dim": None, "K1": 64, "epochs1": 6,
+        "K": 15, "L": 15, "output_dim": 64, "num_heads": 4,
+        "input_dropout": 0.2, "attn_dropout": 0.2, "radio_dropout": 0.3, "weight_decay": 0.05,
+        "query_radio_dropout": 0.15, "epochs": 40, "batch_size": 8, "lr": 1e-3, "amp": False,
+        "average_epochs": 5, "ensemble": 3,
     },
     "tiny": {  # tests and smoke runs on the tiny synthetic preset: seconds, not minutes
         **_PAPER, "K1": 15, "proj_dim": 64, "epochs1": 2,
@@ -87,6 +103,7 @@ class Stage2Conf:
     weight_decay: float
     epochs: int
     query_radio_dropout: float
+    ensemble: int
 
 
 @dataclass(frozen=True)
@@ -101,6 +118,7 @@ class RuntimeConf:
     amp: bool
     seed: int
     val_batch_size: int
+    average_epochs: int
 
 
 @dataclass(frozen=True)
@@ -154,7 +172,7 @@ FLAT: dict[str, tuple[str, str]] = {
 }
 ENTRIES = ("affinities", "affinity_conf", *FLAT)
 
-COUNTS = ("K1", "K", "L", "output_dim", "num_heads", "epochs", "epochs1", "batch_size",
+COUNTS = ("K1", "K", "L", "output_dim", "num_heads", "epochs", "epochs1", "batch_size", "ensemble",
           "val_batch_size", "num_bins", "lr", "lr_decay")
 DROPOUTS = ("input_dropout1", "input_dropout", "attn_dropout", "radio_dropout",
             "query_radio_dropout")
@@ -171,6 +189,7 @@ def check_conf(conf: dict[str, Any]) -> None:
         positive(f"--{key}", conf[key])
     positive("--proj_dim", conf["proj_dim"])
     positive("--num_layers", conf["num_layers"], zero=True)
+    positive("--average_epochs", conf["average_epochs"], zero=True)
     positive("--weight_decay", conf["weight_decay"], zero=True)
     positive("--weight_decay1", conf["weight_decay1"], zero=True)
     for key in DROPOUTS:

@@ -19,7 +19,7 @@ from typing import Sequence
 
 from gcsa_hloc import evaluate, logger, report, train, train_inputs
 from gcsa_hloc.errors import (FormatError, UnknownNameError, UserError, command, existing_dir,
-                              existing_file, output_dir)
+                              existing_file, output_dir, positive)
 from gcsa_hloc.train_conf import CONFS as TRAIN_CONFS
 
 # table label -> (method, training conf overrides)
@@ -72,6 +72,7 @@ def main(
     outputs: Path | None = None,
     train_conf: str = "cpu",
     variants: Sequence[str] | None = None,
+    train_seed: int = 0,
     **inputs: Path | None,
 ) -> dict:
     """Train the variants (cached in compare/ beside `results`) and return evaluate.main's
@@ -87,21 +88,22 @@ def main(
     check_inputs(found)
     fit, select, val = found["fit"], found["select"], found["val"]
     global_descriptors, side_info = found["global_descriptors"], found["side_info"]
-    fitted = train.fit_to_labels(TRAIN_CONFS[train_conf], fit, "--fit")
+    fitted = train.fit_to_labels({**TRAIN_CONFS[train_conf], "seed": train_seed}, fit, "--fit")
     compare = Path(results).parent / "compare"
     output_dir("--results", compare)
     checkpoints = {}
     for label in variants or VARIANTS:
         method, overrides = VARIANTS[label]
         conf = {**fitted, **overrides}
-        out = compare / f"{train_conf}-{label.replace(' ', '_').replace('+', 'p')}"
+        out = compare / (f"{train_conf}-{label.replace(' ', '_').replace('+', 'p')}"
+                         + (f"-seed{train_seed}" if train_seed else ""))
         logger.info("Training %s into %s.", label, out)
         checkpoints[label] = train.main(conf, fit, [select], [global_descriptors], out,
                                         side_info=side_info, method=method)
         stage1 = out / "stage1" / "best.pt"  # absent where W is the identity
         if method == "gcsa" and stage1.exists():
             checkpoints[f"{label} (stage 1 only)"] = stage1
-    return evaluate.main([val], [global_descriptors], compare / f"{train_conf}.json",
+    return evaluate.main([val], [global_descriptors], compare / f"{train_conf}{f'-seed{train_seed}' if train_seed else ''}.json",
                          side_info=side_info, checkpoints=checkpoints)
 
 
@@ -120,8 +122,11 @@ def cli(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--side_info", type=Path)
     parser.add_argument("--train_conf", default="cpu", choices=sorted(TRAIN_CONFS))
     parser.add_argument("--variants", nargs="+", choices=sorted(VARIANTS))
+    parser.add_argument("--train_seed", type=int, default=0,
+                        help="seed of every variant's training")
     args = parser.parse_args(argv)
-    return main(args.results, args.outputs, args.train_conf, args.variants,
+    positive("--train_seed", args.train_seed, zero=True)
+    return main(args.results, args.outputs, args.train_conf, args.variants, args.train_seed,
                 **{k: getattr(args, k) for k in INPUTS})
 
 

@@ -88,6 +88,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                         help="matcher of the GCSA labels (default: LightGlue on CUDA, else mnn)")
     parser.add_argument("--train_conf", choices=sorted(train_conf.CONFS),
                         help="GCSA training conf (default: by size and device)")
+    parser.add_argument("--train_seed", type=int, default=0, help="GCSA training's seed")
     parser.add_argument("--num_map_pairs", type=int, default=5)
     parser.add_argument("--num_loc", type=int, nargs="+", default=[10],
                         help="retrieved images per query (several: one localization each)")
@@ -107,6 +108,7 @@ def check_args(args: argparse.Namespace) -> tuple[list[str], list[str], dict | N
     without queries_gt.txt)."""
     positive("--num_map_pairs", args.num_map_pairs)
     positive("--num_candidates", args.num_candidates)
+    positive("--train_seed", args.train_seed, zero=True)
     for k in args.num_loc:
         positive("--num_loc", k)
     if args.label_matcher is not None:
@@ -176,7 +178,7 @@ def run(args: argparse.Namespace) -> dict:
                 checkpoint = train_from_sfm.main(
                     reference_sfm, feature_path, global_descriptors, outputs / "gcsa",
                     side_info_path=side, train_conf=args.train_conf,
-                    matcher=args.label_matcher)["checkpoint"]
+                    matcher=args.label_matcher, train_seed=args.train_seed)["checkpoint"]
             # the one changed line: pairs_from_retrieval.main -> pairs_from_gcsa.main
             pairs_from_gcsa.main(global_descriptors, loc_pairs, max(num_loc),
                                  query_prefix="query", db_model=reference_sfm,

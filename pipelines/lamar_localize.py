@@ -51,10 +51,11 @@ from gcsa_hloc import (
 )
 from gcsa_hloc.backends import resolve_device
 from gcsa_hloc.capture import Capture, ImageRecord, read_trajectories
-from gcsa_hloc.evaluate import (POSE_THRESHOLDS, lamar_pose_errors, pose_errors, pose_recall,
-                                ranked_relevance, retrieval_metrics)
+from gcsa_hloc.evaluate import (POSE_THRESHOLDS, expanded_frames, lamar_pose_errors, pose_errors,
+                                pose_successes, ranked_relevance, retrieval_per_query)
 from gcsa_hloc.errors import (FormatError, UnknownNameError, UserError, about, command,
                               existing_dir, existing_file, output_dir, output_file, positive)
+from gcsa_hloc.intervals import mean_interval, paired_differences
 from gcsa_hloc.io import (pairs_to_retrieval, read_pairs, read_results, write_results,
                           write_top_pairs)
 from gcsa_hloc.labels import load_labels
@@ -132,7 +133,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--outputs", type=Path, default=Path("outputs"))
     parser.add_argument("--preset", default="default", choices=sorted(synthetic.PRESETS),
                         help="synthetic scene when no --scene_dir is given")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0,
+                        help="the synthetic scene, label split and RANSAC")
+    parser.add_argument("--train_seed", type=int, default=0,
+                        help="GCSA/CSA training (initialisation, batches, dropout)")
     parser.add_argument("--reranker", nargs="+", default=["gcsa"],
                         help=f"one or several of {sorted(RERANKERS)}, or all")
     parser.add_argument("--checkpoint", type=Path, help="GCSA checkpoint (skips training)")
@@ -167,6 +171,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                              "(rig poses expanded to every camera of rigs.txt)")
     parser.add_argument("--oracle", action="store_true",
                         help="also localize with pairs from the true poses (checks localization)")
+    parser.add_argument("--shuffle_query_radio", action="store_true",
+                        help="negative control: permute the query images' radio among them "
+                             "(seeded by --seed); GCSA's radio gain should vanish")
     parser.add_argument("--json", type=Path, help="results JSON (default: in the outputs folder)")
     parser.add_argument("--no_pictures", action="store_true",
                         help="skip the example, matches and floor-map PNGs beside the JSON")
@@ -265,10 +272,14 @@ def describe_globally(run: Run, feats: Step, conf: dict | str) -> Step:
 def side_information(run: Run) -> Step:
     """Database poses and radio descriptors (past-only window for queries)."""
     sessions = [run.args.map_session, *run.queries]
-    step = run.steps.step("side_info", "lamar", {"sessions": sessions}, **run.sessions(sessions))
+    shuffle = run.args.seed if run.args.shuffle_query_radio else None
+    conf = {"sessions": sessions, **({"shuffle_query_radio": shuffle} if shuffle is not None else {})}
+    step = run.steps.step("side_info", "lamar" if shuffle is None else "lamar-shuffled", conf,
+                          **run.sessions(sessions))
     if not step.done:
         with run.timer("side information"):
-            side_info.main(run.scene, step / "side_info.h5", sessions=sessions)
+            side_info.main(run.scene, step / "side_info.h5", sessions=sessions,
+                           shuffle_query_radio=shuffle)
     return step.finish()
 
 
@@ -344,7 +355,8 @@ def label(run: Run, feats: Step, glob: Step, mode: str) -> Step:
 def train_reranker(run: Run, method: str, labels: Step, glob: Step, side: Step,
                    descriptor_conf: dict) -> Step:
     """A CSA or GCSA checkpoint trained on the map labels (resumes an interrupted training)."""
-    conf = train.fit_to_labels(train_conf.CONFS[run.args.train_conf], labels / "labels-fit.npz")
+    conf = train.fit_to_labels({**train_conf.CONFS[run.args.train_conf], "seed": run.args.train_seed},
+                               labels / "labels-fit.npz")
     step = run.steps.step("train", f"{method}-{run.args.train_conf}", {"method": method, **conf},
                           labels=labels, descriptors=glob, side=side)
     if not step.done:
@@ -412,52 +424,82 @@ def localize_queries(run: Run, ranking: Step, k: int, feats: Step, matches: Step
     return step.finish()
 
 
-def pose_errors_of(run: Run, step: Step, sid: str) -> tuple[Any, Any]:
-    """Errors of a localization step's poses of one query session: counted as LaMAR counts them
-    (its poses file, rigs expanded to every camera of rigs.txt), or per query image present
-    with `--recall_per_image`."""
+def pose_errors_of(run: Run, step: Step, sid: str
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Errors of a localization step's poses of one query session, and the frame (session,
+    timestamp, rig or camera: the bootstrap unit) of each: counted as LaMAR counts them (its
+    poses file, rigs expanded to every camera of rigs.txt), or per query image present with
+    `--recall_per_image`."""
     if run.args.recall_per_image:
-        gt = {r.name: r.cam_to_world for r in run.queries[sid]}
-        return pose_errors(read_results(step / "results.txt"), gt)
+        records = run.queries[sid]
+        gt = {r.name: r.cam_to_world for r in records}
+        frames = [(sid, r.timestamp, r.key_id) for r in records]
+        return (*pose_errors(read_results(step / "results.txt"), gt), np.array(frames, str))
     session = run.capture.session(sid)
     poses = read_trajectories(step / f"poses_{run.scene.name}_{sid}.txt")
     estimates = {key: poses[key] for key in poses.keys()}
-    return lamar_pose_errors(estimates, session.query_ground_truth(), session.rigs)
+    gt = session.query_ground_truth()
+    frames = [(sid, ts, device) for ts, device in expanded_frames(gt, session.rigs)]
+    return (*lamar_pose_errors(estimates, gt, session.rigs), np.array(frames, str))
 
 
-def retrieval_per_device(run: Run, pairs: Path, labels: dict) -> dict[str, dict]:
-    """mAP@10 and Recall@10 of a ranking by the query_val labels, per device and pooled."""
+def retrieval_per_device(run: Run, pairs: Path, labels: dict
+                         ) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """Per-query AP@10 and hit@10 of a ranking by the query_val labels, with the frame of each
+    query (the cameras of a rig frame share one), per device and pooled: {device: {"map@10" /
+    "recall@10": (values, frames)}} of the queries with a relevant map image."""
     retrieval = pairs_to_retrieval(read_pairs(pairs))
     rel, num_pos = ranked_relevance(retrieval, labels, run.args.num_candidates)
+    keep, values = retrieval_per_query(rel, num_pos, map_ks=(10,), recall_ks=(10,))
     devices = np.array([device_of(str(q).split("/", 1)[0]) for q in labels["query_names"]])
+    records = {r.name: r for recs in run.queries.values() for r in recs}
+    kept = [records[str(q)] for q in labels["query_names"][keep]]
+    frames = np.array([(r.session, r.timestamp, r.key_id) for r in kept], str)
     out = {}
     for device in [*sorted(set(devices.tolist())), "all"]:
-        rows = devices == device if device != "all" else np.ones(len(devices), bool)
-        metrics = retrieval_metrics(rel[rows], num_pos[rows])
-        out[device] = {"num_queries": metrics["num_queries"], "map@10": 100 * metrics["mAP@10"],
-                       "recall@10": 100 * metrics["Recall@10"]}
+        rows = devices[keep] == device if device != "all" else np.ones(len(kept), bool)
+        out[device] = {"map@10": (values["mAP@10"][rows], frames[rows]),
+                       "recall@10": (values["Recall@10"][rows], frames[rows])}
     return out
 
 
 def evaluate(run: Run, rankings: dict[str, Step], localized: dict[tuple[str, int], Step],
              labels: dict | None) -> tuple[dict, dict]:
-    """Pose recall per device and top-k, retrieval metrics per re-ranker and device; and the
-    errors."""
+    """Pose recall per device and top-k, retrieval metrics per re-ranker and device, each with
+    its 95 % bootstrap interval over query frames, and each re-ranker's paired difference to
+    `none` (`minus_none`); and the errors."""
     counting = "per query image" if run.args.recall_per_image else "lamar"
-    results: dict[str, Any] = {"scene": str(run.scene), "pose_counting": counting,
+    results: dict[str, Any] = {"scene": str(run.scene), "seed": run.args.seed,
+                               "train_seed": run.args.train_seed, "pose_counting": counting,
                                "rerankers": {}}
     errors: dict[str, dict] = {}
+    outcomes: dict[str, dict] = {}  # name -> device -> metric (-> threshold) -> (values, frames)
     for (name, k), step in localized.items():
         entry = results["rerankers"].setdefault(name, {"localization": {}, "retrieval": None})
         entry.setdefault("poses", {})[f"top{k}"] = step.identity
         for sid in run.evaluated:
             device = device_of(sid)
-            rot, trans = pose_errors_of(run, step, sid)
+            rot, trans, frames = pose_errors_of(run, step, sid)
+            ok = {th: (v, frames) for th, v in pose_successes(rot, trans).items()}
+            outcomes.setdefault(name, {}).setdefault(device, {})[f"top{k}"] = ok
+            cis = {th: mean_interval(*v).scaled(100) for th, v in ok.items()}
             loc = entry["localization"].setdefault(device, {"num_queries": len(rot)})
-            loc[f"top{k}"] = {th: 100 * v for th, v in pose_recall(rot, trans).items()}
+            loc[f"top{k}"] = {th: ci.value for th, ci in cis.items()}
+            loc[f"top{k}_ci95"] = {th: ci.bounds for th, ci in cis.items()}
             errors.setdefault(name, {}).setdefault(device, {})[f"top{k}"] = (rot, trans)
         if labels is not None and name != "oracle" and entry["retrieval"] is None:
-            entry["retrieval"] = retrieval_per_device(run, rankings[name] / "pairs.txt", labels)
+            per_device = retrieval_per_device(run, rankings[name] / "pairs.txt", labels)
+            entry["retrieval"] = {}
+            for device, metrics in per_device.items():
+                outcomes[name].setdefault(device, {}).update(metrics)
+                cis = {key: mean_interval(*v).scaled(100) for key, v in metrics.items()}
+                entry["retrieval"][device] = {
+                    "num_queries": len(metrics["map@10"][0]),
+                    **{key: ci.value for key, ci in cis.items()},
+                    **{f"{key}_ci95": ci.bounds for key, ci in cis.items()}}
+    for name, entry in results["rerankers"].items():
+        if name != "none" and "none" in outcomes:
+            entry["minus_none"] = paired_differences(outcomes[name], outcomes["none"], 100)
     return results, errors
 
 
@@ -495,6 +537,7 @@ def check_args(args: argparse.Namespace) -> None:
     for k in args.num_loc:
         positive("--num_loc", k)
     positive("--seed", args.seed, zero=True)
+    positive("--train_seed", args.train_seed, zero=True)
     resolve_rerankers(args.reranker)
     features.check_conf(args.local_features, "--local_features")
     global_features.check_conf(args.global_features, "--global_features")

@@ -1,29 +1,48 @@
-"""Spread of the main job's numbers over runs with different seeds: mean and range per cell.
+"""Spread of the main job's numbers over runs with different seeds: mean, range and the 95 %
+interval of the mean per cell.
 
 Each `pipelines.lamar_localize --seed S` run generates its own synthetic scene (the scene seed)
-and seeds its labels, training and RANSAC with S, so the spread over seeds says how much a
-headline number depends on the draw of the scene and of the training:
+and seeds its labels and RANSAC with S, so the spread over seeds says how much a headline number
+depends on the draw of the scene. One command runs the main job once per seed, into the same
+`--outputs` (what does not depend on the seed is shared), and prints the table:
+
+    python -m pipelines.seed_spread --seeds 0 1 2 3 4 [-- FLAGS OF pipelines.lamar_localize]
+
+or once per training seed on one scene (`--train_seeds`: everything but the training and what
+follows it is shared), which says how much a number depends on the draw of the training:
+
+    python -m pipelines.seed_spread --train_seeds 0 1 2 3 4 [-- FLAGS OF pipelines.lamar_localize]
+
+or reads the results.json of runs made before:
 
     python -m pipelines.seed_spread outputs/results/synthetic-default-seed{0,1,2}/results.json
 
-prints, per re-ranker and device, `mean [min, max]` of top-1 / top-10 recall at (5°, 1 m) and
-of mAP@10, and writes the same as JSON with `--output`.
+Both print, per re-ranker and device, `mean ±t [min, max]` of top-1 / top-10 recall at both pose
+thresholds, of mAP@10 and of R@10 (±t: half the 95 % Student t interval of the mean over the
+runs), and the same for each re-ranker's difference to `none` run by run (rows `<name> - none`,
+paired by run); `--output` writes it as JSON (with `--seeds` by default into `--outputs`).
 """
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
 from gcsa_hloc import logger, report
-from gcsa_hloc.errors import FormatError, UserError, command, existing_file, output_file
+from gcsa_hloc.errors import FormatError, UserError, command, existing_file, output_file, positive
 from gcsa_hloc.evaluate import POSE_THRESHOLDS
+from gcsa_hloc.intervals import seed_interval
+from pipelines import lamar_localize
 
 # cell label -> (top-k, threshold name) of the results' localization entries
 CELLS = {f"{top} {report.pose_label(*POSE_THRESHOLDS[th])}": (top, th)
-         for top, th in (("top1", "5deg_1m"), ("top10", "5deg_1m"), ("top1", "1deg_10cm"))}
+         for top, th in (("top1", "5deg_1m"), ("top10", "5deg_1m"), ("top1", "1deg_10cm"),
+                         ("top10", "1deg_10cm"))}
+RETRIEVAL_CELLS = {"mAP@10": "map@10", "R@10": "recall@10"}  # cell label -> retrieval key
+MINUS_NONE = " - none"  # suffix of the rows of differences to `none`
 
 
 def read_results(path: Path) -> dict:
@@ -36,22 +55,28 @@ def read_results(path: Path) -> dict:
 
 
 def cell_values(results: dict) -> dict[tuple[str, str, str], float]:
-    """{(re-ranker, device, cell): value} of one run: the CELLS and mAP@10, in percent."""
+    """{(re-ranker, device, cell): value} of one run: the CELLS, mAP@10 and R@10 in percent,
+    and each other re-ranker's difference to `none` as re-ranker `<name> - none`."""
     out = {}
     for name, entry in results["rerankers"].items():
         for device, loc in entry["localization"].items():
             for cell, (top, th) in CELLS.items():
                 if top in loc:
                     out[(name, device, cell)] = loc[top][th]
-            retrieval = (entry.get("retrieval") or {}).get(device)
-            if retrieval is not None:
-                out[(name, device, "mAP@10")] = retrieval["map@10"]
-    return out
+        for device, retrieval in (entry.get("retrieval") or {}).items():
+            for cell, key in RETRIEVAL_CELLS.items():
+                if key in retrieval:
+                    out[(name, device, cell)] = retrieval[key]
+    differences = {(name + MINUS_NONE, device, cell): value - out[("none", device, cell)]
+                   for (name, device, cell), value in out.items()
+                   if name != "none" and ("none", device, cell) in out}
+    return {**out, **differences}
 
 
-def spread(paths: Sequence[Path]) -> dict[str, dict[str, dict[str, dict[str, float]]]]:
-    """{re-ranker: {device: {cell: {mean, min, max}}}} over the runs of `paths`, for the cells
-    that every run has (runs with more re-rankers add none)."""
+def spread(paths: Sequence[Path]) -> dict[str, dict[str, dict[str, dict]]]:
+    """{re-ranker: {device: {cell: {mean, min, max, std, ci95}}}} over the runs of `paths`
+    (ci95: the 95 % t interval of the mean), for the cells that every run has (runs with more
+    re-rankers add none)."""
     if len(paths) < 2:
         raise UserError("Give at least two results.json files (one per seed).")
     runs = [cell_values(read_results(p)) for p in paths]
@@ -63,26 +88,35 @@ def spread(paths: Sequence[Path]) -> dict[str, dict[str, dict[str, dict[str, flo
     for name, device, cell in keys:
         values = np.array([run[(name, device, cell)] for run in runs])
         out.setdefault(name, {}).setdefault(device, {})[cell] = {
-            "mean": float(values.mean()), "min": float(values.min()), "max": float(values.max())}
+            "mean": float(values.mean()), "min": float(values.min()), "max": float(values.max()),
+            "std": float(values.std(ddof=1)), "ci95": seed_interval(values).bounds}
     return out
 
 
 def format_spread(table: dict) -> str:
-    """One line per re-ranker and device: `mean [min, max]` per cell."""
-    cells = [*CELLS, "mAP@10"]
+    """One line per re-ranker and device: `mean ±t [min, max]` per cell (±t: half the 95 % t
+    interval of the mean); differences to `none` signed."""
+    cells = [*CELLS, *RETRIEVAL_CELLS]
     columns = [report.Column("re-ranker", 13, "<"), report.Column("device", 10, "<"),
-               *(report.Column(c, 22) for c in cells)]
-    rows = [[name, device, *(f"{v['mean']:.1f} [{v['min']:.1f}, {v['max']:.1f}]" if v else "-"
+               *(report.Column(c, len(c) + 2) for c in cells)]
+    rows = [[name, device, *(spread_cell(v, name.endswith(MINUS_NONE)) if v else "-"
                              for v in (values.get(c) for c in cells))]
             for name, devices in table.items() for device, values in devices.items()]
-    return report.format_table(columns, rows)
+    return report.format_table(report.fit_widths(columns, rows), rows)
+
+
+def spread_cell(stats: dict, sign: bool = False) -> str:
+    """`mean ±t [min, max]` of one cell's statistics."""
+    mean = report.with_interval(stats["mean"], stats["ci95"], sign)
+    return f"{mean} [{stats['min']:.1f}, {stats['max']:.1f}]"
 
 
 def main(paths: Sequence[Path], output: Path | None = None) -> dict:
     """Print the spread table of the runs; write it as JSON to `output` if given."""
     output_file("--output", output, list(paths))
     table = spread([Path(p) for p in paths])
-    print(f"Mean [min, max] over {len(paths)} runs ({', '.join(map(str, paths))}):")
+    print(f"Mean ±t [min, max] over {len(paths)} runs ({', '.join(map(str, paths))}); ±t: half "
+          "the 95 % t interval of the mean:")
     print(format_spread(table))
     if output is not None:
         report.write_json(output, table)
@@ -90,14 +124,87 @@ def main(paths: Sequence[Path], output: Path | None = None) -> dict:
     return table
 
 
+def seed_json(args: argparse.Namespace, seed: int, flag: str = "--seed") -> Path:
+    """The results.json of the run of `seed`: `--json` with `{seed}` filled in, or the main
+    job's default (with `--scene_dir`, one scene for every seed, a `<scene>-seed<S>` folder;
+    for `--train_seed`, a `train-seed<S>` folder in the scene's results)."""
+    if args.json is not None:
+        return Path(str(args.json).replace("{seed}", str(seed)))
+    if flag == "--train_seed":
+        scene = (Path(args.scene_dir).name if args.scene_dir is not None
+                 else f"synthetic-{args.preset}-seed{args.seed}")
+        return args.outputs / "results" / scene / f"train-seed{seed}" / "results.json"
+    scene = (f"{Path(args.scene_dir).name}-seed{seed}" if args.scene_dir is not None
+             else f"synthetic-{args.preset}-seed{seed}")
+    return args.outputs / "results" / scene / "results.json"
+
+
+def check_seeds(seeds: Sequence[int], main_argv: Sequence[str], flag: str = "--seed"
+                ) -> argparse.Namespace:
+    """Refuse seeds and main job flags that cannot give one run per seed; the parsed flags."""
+    for seed in seeds:
+        positive(f"{flag}s", seed, zero=True)
+    if len(set(seeds)) < 2 or len(set(seeds)) < len(seeds):
+        raise UserError(f"{flag}s: give at least two different seeds, got {list(seeds)}.")
+    if any(a == flag or a.startswith(f"{flag}=") for a in main_argv):
+        raise UserError(f"{flag}: {flag}s sets it; leave it out of the main job's flags.")
+    args = lamar_localize.parse_args(main_argv)
+    if args.json is not None and "{seed}" not in str(args.json):
+        raise UserError(f"--json: every seed would write {args.json}; put {{seed}} in it.")
+    return args
+
+
+def run_seeds(seeds: Sequence[int], main_argv: Sequence[str], output: Path | None = None,
+              flag: str = "--seed") -> dict:
+    """Run the main job once per seed of `flag` (`--seed`: scene, labels and RANSAC, or
+    `--train_seed`) with the flags `main_argv` (in this process, into the same outputs), then
+    print and write the spread of their results.json."""
+    args = check_seeds(seeds, main_argv, flag)
+    if output is None:
+        scene = (Path(args.scene_dir).name if args.scene_dir is not None
+                 else f"synthetic-{args.preset}")
+        if flag == "--train_seed" and args.scene_dir is None:
+            scene += f"-seed{args.seed}"
+        seeds_text = "-".join(map(str, seeds))
+        output = args.outputs / "results" / f"spread-{scene}-{flag[2:]}s{seeds_text}.json"
+    output_file("--output", output)
+    paths = [seed_json(args, s, flag) for s in seeds]
+    for seed, path in zip(seeds, paths):
+        logger.info("Main job with %s %d into %s.", flag, seed, path)
+        lamar_localize.main([*main_argv, flag, str(seed), "--json", str(path)])
+    return main(paths, output)
+
+
 @command
 def cli(argv: Sequence[str] | None = None) -> dict:
-    """Entry point of `python -m pipelines.seed_spread RESULTS.json ...`."""
+    """Entry point of `python -m pipelines.seed_spread RESULTS.json ...` or `--seeds S ...
+    [-- MAIN JOB FLAGS]`."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    split = argv.index("--") if "--" in argv else len(argv)
+    own, main_argv = argv[:split], argv[split + 1:]
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("results", type=Path, nargs="+", help="results.json of each run")
+    parser.add_argument("results", type=Path, nargs="*", help="results.json of each run")
+    parser.add_argument("--seeds", type=int, nargs="+",
+                        help="run the main job once per seed (its flags after --)")
+    parser.add_argument("--train_seeds", type=int, nargs="+",
+                        help="run the main job once per training seed (its flags after --)")
     parser.add_argument("--output", type=Path, help="the spread as JSON")
-    args = parser.parse_args(argv)
-    return main(args.results, args.output)
+    args = parser.parse_args(own)
+    if args.seeds is not None and args.train_seeds is not None:
+        parser.error("give either --seeds or --train_seeds")
+    if args.train_seeds is not None:
+        if args.results:
+            parser.error("give either results.json files or --train_seeds, not both")
+        return run_seeds(args.train_seeds, main_argv, args.output, "--train_seed")
+    if args.seeds is None:
+        if main_argv:
+            parser.error("flags after -- are the main job's: give them with --seeds")
+        if not args.results:
+            parser.error("give the results.json of each run, or --seeds")
+        return main(args.results, args.output)
+    if args.results:
+        parser.error("give either results.json files or --seeds, not both")
+    return run_seeds(args.seeds, main_argv, args.output)
 
 
 if __name__ == "__main__":

@@ -10,12 +10,18 @@ Steps, each in its own folder of `--output` keyed by its conf and the content of
    poses, headings), unless `--side_info` gives a file (which may add radio / query headings);
 2. database-database labels (`ground_truth.main_from_model`: each model image a training
    query against its top candidates, its own neighbouring frames excluded; Sampson rule);
-3. a split by query into fit (70 %), select (15 %, model selection) and test (15 %, held out);
+3. a split by query into test (15 %, held out: a place, i.e. a contiguous block of the map
+   along its main horizontal axis, with 5 % of the images on either side dropped, so that the
+   test queries' place was never a training query), then the rest at random into fit (85 %)
+   and select (15 %, model selection);
 4. `train.main` with the affinities the data supports: `positional-db` always, `radio` only
    if the side-info file has radio for the database, `heading` only if it has headings of
    images outside the model (a query compass; model images always have one, queries of an
    hloc dataset do not). Conf: `lamar` on CUDA, else `tiny` below 100 images, else `cpu`;
-5. prints the test part's mAP@10 without re-ranking (`none`) and with the trained model.
+5. prints the test part's mAP@10 without re-ranking (`none`) and with the trained model, and
+   the gain with its 95 % paired bootstrap interval; the gain is stored in the checkpoint
+   ("heldout"), and every re-ranking with it logs the gain and warns where it is not shown
+   to be positive.
 """
 from __future__ import annotations
 
@@ -25,15 +31,18 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+import numpy as np
 import torch
 
 from gcsa_hloc import evaluate, ground_truth, logger, side_info, train
 from gcsa_hloc.affinity import AFFINITIES, check_names
 from gcsa_hloc.errors import (UnknownNameError, UserError, about, command, existing_dir,
                               existing_file, output_dir, positive)
+from gcsa_hloc.intervals import paired_interval
 from gcsa_hloc.io import atomic_path, list_h5_names
 from gcsa_hloc.labels import load_table
 from gcsa_hloc.matching import check_conf as check_matcher
+from gcsa_hloc.model import read_checkpoint, update_checkpoint
 from gcsa_hloc.rerank import get_reranker
 from gcsa_hloc.steps import Steps
 from gcsa_hloc.train_conf import CONFS as TRAIN_CONFS
@@ -41,6 +50,7 @@ from gcsa_hloc.train_inputs import check_h5_images
 
 SMALL_MAP = 100  # posed images below which the CPU default conf is `tiny`
 TEST_FRACTION = 0.15
+TEST_GAP = 0.05  # fraction of the images on either side of the held-out place, left out
 SELECT_FRACTION = 0.15
 
 
@@ -70,9 +80,10 @@ def check_inputs(reference_sfm: Path, features: Path, global_descriptors: Path, 
                  side_info_path: Path | None, train_conf: str | None,
                  affinities: Sequence[str] | None, num_candidates: int | None,
                  matcher: str | None, matches: Path | None, exclude_frames: int,
-                 max_queries: int | None, seed: int) -> list[str]:
+                 max_queries: int | None, seed: int, train_seed: int = 0
+                 ) -> tuple[list[str], dict[str, np.ndarray]]:
     """Refuse bad flags, paths and files before the first step runs; returns the names of the
-    posed model images."""
+    posed model images and their camera-to-world poses."""
     if train_conf is not None and train_conf not in TRAIN_CONFS:
         raise UnknownNameError(f"--train_conf: unknown conf {train_conf!r}; choose from "
                                f"{sorted(TRAIN_CONFS)}.")
@@ -84,12 +95,13 @@ def check_inputs(reference_sfm: Path, features: Path, global_descriptors: Path, 
     positive("--exclude_frames", exclude_frames, zero=True)
     positive("--max_queries", max_queries)
     positive("--seed", seed, zero=True)
+    positive("--train_seed", train_seed, zero=True)
     existing_dir("--reference_sfm", reference_sfm)
     output_dir("--output", output)
     if Path(output).resolve() == Path(reference_sfm).resolve():
         raise UserError(f"--output: {output} is the --reference_sfm folder; pass another one.")
     with about("--reference_sfm"):
-        names, _, _ = ground_truth.posed_model_images(Path(reference_sfm))
+        names, _, poses = ground_truth.posed_model_images(Path(reference_sfm))
     model = f"the model {reference_sfm}"
     check_h5_images("--features", [features], names, "keypoints", model)
     check_h5_images("--global_descriptors", [global_descriptors], names, "global_descriptor",
@@ -97,7 +109,7 @@ def check_inputs(reference_sfm: Path, features: Path, global_descriptors: Path, 
     if side_info_path is not None:
         check_h5_images("--side_info", [side_info_path], names, of=model)
     existing_file("--matches", matches)
-    return names
+    return names, poses
 
 
 def main(
@@ -114,14 +126,15 @@ def main(
     exclude_frames: int = ground_truth.EXCLUDE_FRAMES,
     max_queries: int | None = None,
     seed: int = 0,
+    train_seed: int = 0,
 ) -> dict:
     """Train GCSA on the model; returns {checkpoint, side_info, conf, affinities, test mAP@10 of
     none and gcsa, ...} (also written to `output/result.json`)."""
     start = time.perf_counter()
     output = Path(output)
-    names = check_inputs(reference_sfm, features, global_descriptors, output, side_info_path,
+    names, poses = check_inputs(reference_sfm, features, global_descriptors, output, side_info_path,
                          train_conf, affinities, num_candidates, matcher, matches,
-                         exclude_frames, max_queries, seed)
+                         exclude_frames, max_queries, seed, train_seed)
     steps = Steps(output)  # every file keyed by the content of what it read
     model_id = steps.digests.tree(reference_sfm, sorted(p for p in Path(reference_sfm).iterdir()
                                                         if p.is_file()))
@@ -136,14 +149,15 @@ def main(
     if affinities is None:
         affinities = supported_affinities(side_path, names)
     conf_name = train_conf or choose_conf(len(names), torch.cuda.is_available())
-    conf = {**TRAIN_CONFS[conf_name], "affinities": list(affinities)}
+    conf = {**TRAIN_CONFS[conf_name], "affinities": list(affinities), "seed": train_seed}
     logger.info("Training conf %s with affinities %s (%d model images).", conf_name,
                 conf["affinities"], len(names))
     if num_candidates is None:
         num_candidates = max(conf["K"], conf["K1"])
     label_conf = dict(num_candidates=num_candidates, matcher=matcher, seed=seed,
                       exclude_frames=exclude_frames, max_queries=max_queries,
-                      test_fraction=TEST_FRACTION, select_fraction=SELECT_FRACTION)
+                      test_fraction=TEST_FRACTION, test_gap=TEST_GAP, test_split="place",
+                      select_fraction=SELECT_FRACTION)
     labels = steps.step("labels", "model", label_conf, model=model_id,
                         features=steps.file(features), descriptors=steps.file(global_descriptors),
                         matches=steps.file(matches))
@@ -152,10 +166,11 @@ def main(
                                      labels / "labels.npz", num_candidates, max_queries, matcher,
                                      matches, seed, exclude_frames)
         ground_truth.split_labels(labels / "labels.npz", labels / "labels-rest.npz",
-                                  labels / "labels-test.npz", TEST_FRACTION, seed)
+                                  labels / "labels-test.npz", TEST_FRACTION, seed,
+                                  centres={n: T[:3, 3] for n, T in poses.items()}, gap=TEST_GAP)
         ground_truth.split_labels(labels / "labels-rest.npz", labels / "labels-fit.npz",
                                   labels / "labels-select.npz",
-                                  SELECT_FRACTION / (1 - TEST_FRACTION), seed)
+                                  SELECT_FRACTION, seed)
     labels.finish()
     fit, test = labels / "labels-fit.npz", labels / "labels-test.npz"
     conf = train.fit_to_labels(conf, fit)
@@ -164,22 +179,44 @@ def main(
     checkpoint = train.main(conf, fit, [labels / "labels-select.npz"], [global_descriptors],
                             trained.dir, side_info=side_path, method="gcsa",
                             descriptor_conf={"name": Path(global_descriptors).stem})
+    heldout = heldout_gain(test, global_descriptors, side_path, checkpoint)
+    if read_checkpoint(checkpoint).get("heldout") != heldout:
+        update_checkpoint(checkpoint, heldout=heldout)
     trained.finish()
-    table, splits = load_table([test], [global_descriptors], side_path)
-    metrics = evaluate.compare(table, splits[0], {
-        "none": get_reranker("none"), "gcsa": get_reranker("gcsa", {"device": "cpu"}, checkpoint)})
     result = dict(checkpoint=str(checkpoint), side_info=str(side_path), conf=conf_name,
-                  affinities=conf["affinities"],
-                  test_queries=int(metrics["none"]["num_queries"]),
-                  map10_none=100 * metrics["none"]["mAP@10"],
-                  map10_gcsa=100 * metrics["gcsa"]["mAP@10"],
+                  affinities=conf["affinities"], test_queries=heldout["queries"],
+                  map10_none=heldout["map10_none"], map10_gcsa=heldout["map10_gcsa"],
+                  gain=heldout["gain"], gain_ci95=heldout["gain_ci95"],
                   seconds=time.perf_counter() - start)
-    print(f"held-out map queries ({result['test_queries']} with a relevant candidate): mAP@10 "
-          f"none {result['map10_none']:.1f} -> gcsa {result['map10_gcsa']:.1f} "
-          f"({result['map10_gcsa'] - result['map10_none']:+.1f}); checkpoint {checkpoint}")
+    low, high = heldout["gain_ci95"]
+    print(f"held-out place ({heldout['queries']} queries with a relevant candidate): mAP@10 "
+          f"none {heldout['map10_none']:.1f} -> gcsa {heldout['map10_gcsa']:.1f}, gain "
+          f"{heldout['gain']:+.1f} [{low:+.1f}, {high:+.1f}] (95 % paired bootstrap); "
+          f"checkpoint {checkpoint}")
     with atomic_path(output / "result.json") as tmp:
         tmp.write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def heldout_gain(test: Path, global_descriptors: Path, side_path: Path, checkpoint: Path
+                 ) -> dict:
+    """mAP@10 of none and gcsa on the held-out place, and gcsa's gain with its 95 % paired
+    bootstrap interval (units: query frames where the names tell them, else images)."""
+    table, splits = load_table([test], [global_descriptors], side_path)
+    split = splits[0]
+    rerankers = {"none": get_reranker("none"),
+                 "gcsa": get_reranker("gcsa", {"device": "cpu"}, checkpoint)}
+    ap, keep = {}, None
+    for name, reranker in rerankers.items():
+        labels, _ = evaluate.ranked_labels(table, split, reranker, label=name)
+        keep, values = evaluate.retrieval_per_query(labels, split.num_pos)
+        ap[name] = values["mAP@10"]
+    units = evaluate.frame_units([table.names[i] for i in split.query[torch.from_numpy(keep)]])
+    gain = paired_interval(ap["gcsa"], ap["none"], units).scaled(100)
+    return {"split": "place", "queries": int(keep.sum()),
+            "map10_none": 100 * float(ap["none"].mean()),
+            "map10_gcsa": 100 * float(ap["gcsa"].mean()),
+            "gain": gain.value, "gain_ci95": gain.bounds}
 
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
@@ -200,7 +237,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--matches", type=Path, help="existing matches of the labelled pairs")
     parser.add_argument("--exclude_frames", type=int, default=ground_truth.EXCLUDE_FRAMES)
     parser.add_argument("--max_queries", type=int, help="subsample the training queries")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="the label splits")
+    parser.add_argument("--train_seed", type=int, default=0,
+                        help="GCSA training (initialisation, batches, dropout)")
     return parser.parse_args(argv)
 
 
@@ -210,7 +249,8 @@ def cli(argv: Sequence[str] | None = None) -> dict:
     args = parse_args(argv)
     return main(args.reference_sfm, args.features, args.global_descriptors, args.output,
                 args.side_info, args.train_conf, args.affinities, args.num_candidates,
-                args.matcher, args.matches, args.exclude_frames, args.max_queries, args.seed)
+                args.matcher, args.matches, args.exclude_frames, args.max_queries, args.seed,
+                args.train_seed)
 
 
 if __name__ == "__main__":

@@ -6,8 +6,10 @@ import pytest
 import torch
 
 from gcsa_hloc import evaluate
-from gcsa_hloc.evaluate import (METRIC_NAMES, compare, expand_rigs, lamar_pose_errors, pose_errors,
-                                pose_recall, retrieval_metrics)
+from gcsa_hloc.evaluate import (METRIC_NAMES, compare, expand_rigs, expanded_frames, frame_units,
+                                lamar_pose_errors, pose_errors, pose_recall, pose_successes,
+                                retrieval_metrics, retrieval_per_query,
+                                retrieval_with_intervals)
 from gcsa_hloc.errors import FormatError
 from gcsa_hloc.io import write_global_descriptors
 from gcsa_hloc.labels import Split, Table, load_labels, load_table
@@ -30,6 +32,36 @@ def test_retrieval_metrics_hand_computed():
     assert m["mAP@20"] == pytest.approx((ap5_q0 + 1 / 7) / 2)
     assert m["Recall@5"] == pytest.approx(0.5)
     assert m["Recall@10"] == pytest.approx(1.0) and m["Recall@20"] == pytest.approx(1.0)
+
+
+def test_per_query_values_are_what_the_metrics_average():
+    labels = np.array([[1, 0, 1, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0, 1]], bool)
+    keep, values = retrieval_per_query(labels, np.array([3, 0, 1]))
+    np.testing.assert_array_equal(keep, [True, False, True])
+    np.testing.assert_allclose(values["mAP@10"], [(1 + 2 / 3) / 3, 1 / 7])
+    np.testing.assert_array_equal(values["Recall@5"], [1.0, 0.0])
+    metrics = retrieval_metrics(labels, np.array([3, 0, 1]))
+    assert metrics == pytest.approx({"num_queries": 2, **{m: v.mean() for m, v in values.items()}})
+    intervals = retrieval_with_intervals(labels, np.array([3, 0, 1]), np.arange(3))
+    assert set(intervals) == {*metrics, *(f"{m}_ci95" for m in METRIC_NAMES)}
+    for m in METRIC_NAMES:
+        low, high = intervals[f"{m}_ci95"]
+        assert low <= intervals[m] <= high and intervals[m] == pytest.approx(metrics[m])
+    assert intervals["Recall@5_ci95"] == [0.0, 1.0]  # two queries: one hit, one miss
+
+
+def test_frame_units_of_lamar_names():
+    """Cameras of one HoloLens frame share a unit, phone images and other names are their own."""
+    names = ["query_val_hololens/raw_data/hl_1/images/hetlf/100.jpg",
+             "query_val_hololens/raw_data/hl_1/images/hetrf/100.jpg",
+             "query_val_hololens/raw_data/hl_1/images/hetlf/200.jpg",
+             "query_val_hololens/raw_data/hl_2/images/hetlf/100.jpg",
+             "query_val_phone/raw_data/ios_1/images/100.jpg", "q/raw_data/0.jpg",
+             "query_val_phone/raw_data/ios_1/images/left.jpg"]
+    units = frame_units(names)
+    assert units[0] == units[1] == "query_val_hololens/hl_1/100"
+    assert len(set(units)) == len(names) - 1
+    assert units[4] == "query_val_phone/ios_1/100" and units[5:].tolist() == names[5:]
 
 
 def test_ap_normalised_by_min_k_num_rel():
@@ -62,6 +94,9 @@ def test_pose_errors_and_recall():
     assert np.isinf(rot[3]) and np.isinf(trans[3])
     rec = pose_recall(rot, trans)
     assert rec == {"1deg_10cm": 0.25, "5deg_1m": 0.75}
+    ok = pose_successes(rot, trans)
+    np.testing.assert_array_equal(ok["1deg_10cm"], [True, False, False, False])
+    np.testing.assert_array_equal(ok["5deg_1m"], [True, True, True, False])
 
 
 def _write_gt(path, topk, labels, q_names, db_names):
@@ -92,6 +127,10 @@ def test_lamar_counting_expands_rigs_to_every_camera():
     np.testing.assert_allclose(expanded[(2, "cam_r")][:3, 3], [3.05, 0, 0])
     rot, trans = lamar_pose_errors(est, gt, rigs)
     assert len(rot) == 7 and np.isinf(trans).sum() == 2
+    frames = expanded_frames(gt, rigs)  # the rig frame of each error, in their order
+    assert frames == [(1, "rig")] * 2 + [(2, "rig")] * 2 + [(3, "rig")] * 2 + [(4, "phone")]
+    assert [ts for ts, _ in expanded] == [ts for ts, _ in frames]
+    np.testing.assert_array_equal(np.isinf(trans), [False, False, False, False, True, True, False])
     assert pose_recall(rot, trans)["5deg_1m"] == pytest.approx(3 / 7)  # frame 2 x 2, phone
     # per image present (frame 1: both cameras, frame 2: cam_l only, frame 3: cam_r only)
     images = {k: v for k, v in expanded.items() if k not in {(2, "cam_r"), (3, "cam_l")}}
@@ -136,8 +175,20 @@ def test_compare_table_and_plot(tmp_path):
     assert results["none"]["mAP@5"] == pytest.approx((1 / 3 + 1 / 2) / 2)
     assert results["third first"]["mAP@1"] == 0.5  # relevant at ranks 1 and 3
     assert results["third first"]["mAP@5"] == pytest.approx((1 + 1 / 3) / 2)
+    for metrics in results.values():  # 2 images of one frame of a rig: one unit
+        assert all(metrics[f"{m}_ci95"][0] <= metrics[m] <= metrics[f"{m}_ci95"][1]
+                   for m in METRIC_NAMES)
+    assert results["third first"]["mAP@1_ci95"] == [0.0, 1.0]  # 2 units: a hit, a miss
     text = retrieval_table(results, METRIC_NAMES)
     assert text.splitlines()[0].startswith("Method") and "third first" in text
+    assert "50.0 ±50.0" in text  # mAP@1 of third first
+    assert len({len(line) for line in text.splitlines()}) == 1  # aligned
+    rig = Table(["q/raw_data/h/images/l/5.jpg", "q/raw_data/h/images/r/5.jpg",
+                 *(str(i) for i in range(4))], torch.eye(6))
+    frame = Split("rig", torch.tensor([0, 1]), split.candidates + 2, split.labels,
+                  split.num_pos)
+    together = compare(rig, frame, {"third first": third_first}, batch_size=2)["third first"]
+    assert together["mAP@1_ci95"] == [0.5, 0.5]  # one frame: every resample is that frame
     plot_retrieval(tmp_path / "chart.png", results, METRIC_NAMES, "toy")
     assert (tmp_path / "chart.png").read_bytes()[:4] == b"\x89PNG"
 
@@ -163,7 +214,11 @@ def test_cli_compares_registered_rerankers(tmp_path, capsys):
     expected = retrieval_metrics(labels, labels.sum(1))
     for key in ("mAP@1", "mAP@10", "Recall@5"):
         assert report["results"]["none"][key] == pytest.approx(expected[key])
-    assert json.loads((tmp_path / "res.json").read_text())["num_queries"] == 6
+    on_disk = json.loads((tmp_path / "res.json").read_text())
+    assert on_disk["num_queries"] == 6
+    for metrics in on_disk["results"].values():
+        assert all(metrics[f"{m}_ci95"][0] <= metrics[m] <= metrics[f"{m}_ci95"][1]
+                   for m in METRIC_NAMES)
     assert (tmp_path / "res.png").exists()
     assert "GCSA (visual)" in capsys.readouterr().out
     save_checkpoint(tmp_path / "big.pt", GCSA(8, 4, 16, 25, 25, 1, 2, 0), [], reranker="gcsa")

@@ -216,3 +216,19 @@ def test_labels_follow_rooms(labelled):
     other_rate = counts["other_floor_relevant"] / counts["other_floor"]
     assert counts["same_room_relevant"] >= 10 and same_rate >= 0.1, counts
     assert other_rate <= 0.05 and other_rate <= same_rate / 4, counts
+
+
+def test_place_block_holds_out_a_contiguous_place_with_a_gap():
+    from gcsa_hloc.ground_truth import place_block
+
+    rng = np.random.default_rng(0)
+    centres = np.stack([rng.uniform(0, 100, 400), rng.uniform(0, 10, 400), rng.uniform(0, 3, 400)], 1)
+    held, dropped = place_block(centres, 0.15, 0.05, seed=3)
+    assert held.sum() == 60 and dropped.sum() == 40 and not (held & dropped).any()
+    x = centres[:, 0]  # the main horizontal axis
+    kept = ~held & ~dropped
+    lo, hi = x[held].min(), x[held].max()
+    assert not ((x[kept] > lo) & (x[kept] < hi)).any()  # no kept image inside the place
+    gap = np.minimum(np.abs(x[kept, None] - x[None, held]).min(1), 1e9)
+    assert gap.min() > 0.5  # the dropped images stand between the place and the rest
+    assert not np.array_equal(place_block(centres, 0.15, 0.05, seed=4)[0], held)

@@ -76,7 +76,28 @@ def test_pairs_and_checkpoint(run):
     assert top1 == {q: v[:1] for q, v in gcsa.items()}
     ckpt = list((outputs / "gcsa").glob("train/gcsa-*/gcsa.pt"))
     assert len(ckpt) == 1
-    assert read_checkpoint(ckpt[0])["affinity"] == ["positional-db"]  # no radio, no compass
+    ckpt = read_checkpoint(ckpt[0])
+    assert ckpt["affinity"] == ["positional-db"]  # no radio, no compass
+    heldout = ckpt["heldout"]  # the gain on a place held out from training, with its interval
+    assert heldout["split"] == "place" and heldout["queries"] > 0
+    low, high = heldout["gain_ci95"]
+    assert low <= heldout["gain"] <= high
+    assert heldout["gain"] == pytest.approx(heldout["map10_gcsa"] - heldout["map10_none"])
+
+
+def test_heldout_gain_is_logged_and_warned_about(caplog):
+    from gcsa_hloc.rerank.learned import report_heldout
+
+    entry = {"map10_none": 20.0, "map10_gcsa": 30.0, "queries": 12}
+    with caplog.at_level("INFO", logger="gcsa_hloc"):
+        report_heldout(Path("a.pt"), {**entry, "gain": 10.0, "gain_ci95": [2.0, 18.0]})
+        report_heldout(Path("b.pt"), {**entry, "gain": 10.0, "gain_ci95": [-1.0, 18.0]})
+        report_heldout(Path("c.pt"), {**entry, "gain": -3.0, "gain_ci95": [-9.0, -1.0]})
+        report_heldout(Path("d.pt"), None)
+    levels = [(r.levelname, r.getMessage().split(":")[0]) for r in caplog.records]
+    assert levels == [("INFO", "Checkpoint a.pt"), ("WARNING", "Checkpoint b.pt"),
+                      ("WARNING", "Checkpoint c.pt")]
+    assert "+10.0 [-1.0, +18.0]" in caplog.records[1].getMessage()
 
 
 def test_bad_dataset_is_one_line(tmp_path):

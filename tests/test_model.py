@@ -3,7 +3,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from gcsa_hloc.model import GCSA, load_checkpoint, save_checkpoint
+from gcsa_hloc.model import GCSA, InputDropout, load_checkpoint, save_checkpoint
 
 B, N, D, K, L = 3, 12, 16, 8, 6
 
@@ -123,3 +123,46 @@ def test_load_checkpoint_names_misshapen_weights(tmp_path):
     with pytest.raises(ValueError, match=r"gcsa.pt.*wrong shapes \['affinity_proj.weight "
                                          r"\(24, 3\) instead of \(24, 13\)'\]"):
         load_checkpoint(path)
+
+
+def test_input_dropout_drops_p_of_every_entry_and_keeps_the_mean():
+    torch.manual_seed(0)
+    dropout = InputDropout(0.3).train()
+    x = torch.rand(16, 65, 4096) + 0.5
+    y = dropout(x)
+    dropped = (y == 0).view(16, 65, 1024, 4).double()
+    # each of the four 16-bit lanes of a 64-bit draw drops p (a draw short of 64 bits would
+    # never drop in its top lane)
+    torch.testing.assert_close(dropped.mean((0, 1, 2)), torch.full((4,), 0.3, dtype=torch.float64),
+                               atol=2e-3, rtol=0)
+    kept = y != 0
+    torch.testing.assert_close(y[kept], x[kept] / 0.7)
+    assert abs(float(y.mean() / x.mean()) - 1) < 2e-3
+    assert torch.equal(dropout.eval()(x), x)
+    assert not torch.equal(InputDropout(0.3).train()(x), y)  # a new mask per call
+
+
+def test_ensemble_shares_the_input_and_averages_its_members_scores(tmp_path):
+    torch.manual_seed(0)
+    single = GCSA(D, D, 24, K, L, 1, 4, 0).eval()
+    torch.manual_seed(0)
+    ensemble = GCSA(D, D, 24, K, L, 1, 4, 0, num_members=3).eval()
+    # member 0 is the single model (same names and initialisation), the others differ
+    members = {k: v for k, v in ensemble.state_dict().items() if k.startswith("members.")}
+    assert {k: v for k, v in ensemble.state_dict().items() if k not in members}.keys() == \
+        single.state_dict().keys()
+    for key, value in single.state_dict().items():
+        assert torch.equal(ensemble.state_dict()[key], value)
+    assert not torch.equal(members["members.0.layers.0.mlp.0.weight"],
+                           single.state_dict()["layers.0.mlp.0.weight"])
+    desc = _desc()
+    outs = ensemble.member_outputs(desc)
+    each = torch.stack([(o[:, 1:] @ o[:, :1].transpose(1, 2)).squeeze(-1) for o in outs])
+    torch.testing.assert_close(ensemble.scores(desc), each.mean(0))
+    torch.testing.assert_close(each[0], single.scores(desc))
+    assert not torch.allclose(each[1], each[0])
+    path = save_checkpoint(tmp_path / "ens.pt", ensemble, [])
+    loaded, ckpt = load_checkpoint(path)
+    assert ckpt["num_members"] == 3 and len(loaded.members) == 2
+    torch.testing.assert_close(loaded.scores(desc), ensemble.scores(desc))
+    assert "num_members" not in torch.load(save_checkpoint(tmp_path / "one.pt", single, []))

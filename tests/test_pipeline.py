@@ -49,16 +49,40 @@ def test_json_schema(run):
                 assert set(loc[top]) == {"1deg_10cm", "5deg_1m"}
                 assert all(0 <= v <= 100 for v in loc[top].values())
                 assert loc[top]["1deg_10cm"] <= loc[top]["5deg_1m"]
+                assert set(loc[f"{top}_ci95"]) == set(loc[top])
+                for th, (low, high) in loc[f"{top}_ci95"].items():
+                    assert 0 <= low <= loc[top][th] <= high <= 100, (name, top, th)
         if name != "oracle":  # per device and pooled
             retrieval = entry["retrieval"]
             assert set(retrieval) == {"phone", "hololens", "all"}
             for metrics in retrieval.values():
-                assert set(metrics) == {"num_queries", "map@10", "recall@10"}
+                assert set(metrics) == {"num_queries", "map@10", "recall@10", "map@10_ci95",
+                                        "recall@10_ci95"}
                 assert 0 <= metrics["map@10"] <= 100 and 0 <= metrics["recall@10"] <= 100
+                for key in ("map@10", "recall@10"):
+                    low, high = metrics[f"{key}_ci95"]
+                    assert 0 <= low <= metrics[key] <= high <= 100, (name, key)
             assert retrieval["all"]["num_queries"] == (retrieval["phone"]["num_queries"]
                                                        + retrieval["hololens"]["num_queries"])
             assert min(r["map@10"] for r in retrieval.values()) <= retrieval["all"]["map@10"]
             assert retrieval["all"]["map@10"] <= max(r["map@10"] for r in retrieval.values())
+        if name == "none":
+            assert "minus_none" not in entry
+            continue
+        none = on_disk["rerankers"]["none"]
+        for device, diff in entry["minus_none"].items():  # paired: this re-ranker - none
+            for top in ("top1", "top10") if device != "all" else ():
+                for th, cell in diff[top].items():
+                    assert cell["value"] == pytest.approx(
+                        entry["localization"][device][top][th]
+                        - none["localization"][device][top][th])
+                    assert cell["ci95"][0] <= cell["value"] <= cell["ci95"][1]
+            for key in ("map@10", "recall@10") if name != "oracle" else ():
+                assert diff[key]["value"] == pytest.approx(
+                    entry["retrieval"][device][key] - none["retrieval"][device][key])
+                assert diff[key]["ci95"][0] <= diff[key]["value"] <= diff[key]["ci95"][1]
+        assert set(entry["minus_none"]) == ({"phone", "hololens"} if name == "oracle"
+                                            else {"phone", "hololens", "all"})
     assert (report_dir(out, scene) / "results.png").stat().st_size > 0
     # every step in its own folder with its configuration; LaMAR submission poses per session
     for step in on_disk["steps"].values():
@@ -87,6 +111,8 @@ def test_pose_recall_counted_as_lamar_counts_it(run):
         assert lamar["hololens"]["num_queries"] == cameras
         assert mine["hololens"]["num_queries"] == images
         assert lamar["phone"] == mine["phone"]  # single cameras count the same either way
+        low, high = mine["hololens"]["top1_ci95"]["5deg_1m"]
+        assert low <= mine["hololens"]["top1"]["5deg_1m"] <= high
         assert per_image["rerankers"][name]["poses"] == results["rerankers"][name]["poses"]
     assert "LaMAR's counting" in localization_table(results, POSE_THRESHOLDS)
 
@@ -195,6 +221,8 @@ def test_comparison_trains_variants_and_tables_every_reranker(run):
     assert {"none", "aqe", "alpha_qe", "superglobal", "radio_filter", "csa", "gcsa +radio",
             "gcsa +radio (stage 1 only)"} <= set(results)
     assert all(0 <= m["mAP@10"] <= 1 for m in results.values())
+    assert all(m[f"{k}_ci95"][0] <= m[k] <= m[f"{k}_ci95"][1] for m in results.values()
+               for k in ("mAP@10", "Recall@10"))
     assert report["num_queries"] == 15  # the query_val images of the tiny scene
     assert (results_json.parent / "compare" / "tiny.png").stat().st_size > 0
     with pytest.raises(SystemExit, match="not the results.json"):

@@ -49,6 +49,45 @@ def test_localization_table_as_printed():
     assert localization_table(unknown, POSE_THRESHOLDS).splitlines()[-1].startswith("oracle")
 
 
+LOCALIZATION_CI = {"pose_counting": "lamar", "rerankers": {
+    "none": {"localization": {
+        "hololens": {"num_queries": 24, "top1": {"1deg_10cm": 8.3, "5deg_1m": 12.5},
+                     "top1_ci95": {"1deg_10cm": [0.0, 16.7], "5deg_1m": [0.0, 25.0]}}},
+        "retrieval": {"hololens": {"map@10": 23.7, "recall@10": 50.0, "map@10_ci95": [15.0, 32.4],
+                                   "recall@10_ci95": [30.0, 70.0]}}},
+    "gcsa": {"localization": {
+        "hololens": {"num_queries": 24, "top1": {"1deg_10cm": 41.7, "5deg_1m": 70.8},
+                     "top1_ci95": {"1deg_10cm": [25.0, 58.3], "5deg_1m": [54.2, 87.5]}}},
+        "retrieval": {"hololens": {"map@10": 61.5, "recall@10": 100.0,
+                                   "map@10_ci95": [50.0, 73.0], "recall@10_ci95": [100.0, 100.0]}},
+        "minus_none": {"hololens": {
+            "top1": {"1deg_10cm": {"value": 33.3, "ci95": [16.7, 50.0]},
+                     "5deg_1m": {"value": 58.3, "ci95": [41.7, 75.0]}},
+            "map@10": {"value": 37.8, "ci95": [25.0, 50.0]},
+            "recall@10": {"value": 50.0, "ci95": [30.0, 70.0]}}}}}}
+
+
+def test_localization_table_with_intervals_and_paired_differences():
+    text = localization_table(LOCALIZATION_CI, POSE_THRESHOLDS)
+    assert text == (
+        "re-ranker    device       #q  top1 1°/10cm  top1 5°/1m  top10 1°/10cm  top10 5°/1m"
+        "      mAP@10        R@10\n" + "-" * 106 + "\n"
+        "none         hololens     24      8.3 ±8.3  12.5 ±12.5              -            -"
+        "   23.7 ±8.7  50.0 ±20.0\n"
+        "gcsa         hololens     24    41.7 ±16.6  70.8 ±16.6              -            -"
+        "  61.5 ±11.5  100.0 ±0.0\n"
+        "#q, recall: LaMAR's counting (every queries.txt key, a rig expanded to every camera of "
+        "rigs.txt).\n"
+        "mAP@10, R@10: the query_val images with a relevant map image; all = pooled.\n"
+        "±: half the 95 % bootstrap interval (query frames resampled, the cameras of a rig frame "
+        "together).\n\n"
+        "difference   device       #q  top1 1°/10cm   top1 5°/1m  top10 1°/10cm  top10 5°/1m"
+        "       mAP@10         R@10\n" + "-" * 109 + "\n"
+        "gcsa - none  hololens     24   +33.3 ±16.6  +58.3 ±16.6              -            -"
+        "  +37.8 ±12.5  +50.0 ±20.0\n"
+        "Paired differences (same query frames resampled for both), 95 % interval as ±.")
+
+
 def test_retrieval_table_as_printed():
     assert retrieval_table(RETRIEVAL, METRIC_NAMES) == (
         "Method           |     mAP@1     mAP@5    mAP@10    mAP@20  Recall@5 Recall@10 "
@@ -64,17 +103,25 @@ def test_retrieval_table_as_printed():
 def test_spread_and_hloc_example_tables_as_printed():
     assert list(CELLS.items()) == [("top1 5°/1m", ("top1", "5deg_1m")),
                                    ("top10 5°/1m", ("top10", "5deg_1m")),
-                                   ("top1 1°/10cm", ("top1", "1deg_10cm"))]
-    spread = {"gcsa": {"phone": {c: {"mean": 1.234, "min": 0.5, "max": 99.25}
-                                 for c in [*CELLS, "mAP@10"]},
-                       "hololens": {"top1 5°/1m": {"mean": 3, "min": 2, "max": 4}}}}
+                                   ("top1 1°/10cm", ("top1", "1deg_10cm")),
+                                   ("top10 1°/10cm", ("top10", "1deg_10cm"))]
+    cell = {"mean": 1.234, "min": 0.5, "max": 99.25, "ci95": [0.2, 2.268]}
+    spread = {"gcsa": {"phone": {c: cell for c in [*CELLS, "mAP@10", "R@10"]},
+                       "hololens": {"top1 5°/1m": {"mean": 3, "min": 2, "max": 4,
+                                                   "ci95": [1.0, 5.0]}}},
+              "gcsa - none": {"phone": {"mAP@10": {"mean": 12.0, "min": -1.0, "max": 20.0,
+                                                   "ci95": [4.0, 20.0]}}}}
     assert format_spread(spread) == (
         "re-ranker    device                top1 5°/1m           top10 5°/1m          "
-        "top1 1°/10cm                mAP@10\n" + "-" * 111 + "\n"
-        "gcsa         phone            1.2 [0.5, 99.2]       1.2 [0.5, 99.2]       "
-        "1.2 [0.5, 99.2]       1.2 [0.5, 99.2]\n"
-        "gcsa         hololens          3.0 [2.0, 4.0]                     -                     "
-        "-                     -")
+        "top1 1°/10cm         top10 1°/10cm                   mAP@10                  R@10\n"
+        + "-" * 158 + "\n"
+        "gcsa         phone       1.2 ±1.0 [0.5, 99.2]  1.2 ±1.0 [0.5, 99.2]  "
+        "1.2 ±1.0 [0.5, 99.2]  1.2 ±1.0 [0.5, 99.2]     1.2 ±1.0 [0.5, 99.2]  "
+        "1.2 ±1.0 [0.5, 99.2]\n"
+        "gcsa         hololens     3.0 ±2.0 [2.0, 4.0]                     -                     "
+        "-                     -                        -                     -\n"
+        "gcsa - none  phone                          -                     -                     "
+        "-                     -  +12.0 ±8.0 [-1.0, 20.0]                     -")
     assert format_header(COLUMNS) == (
         "re-ranker     session                 #q    (1°, 0.1m)      (5°, 1m)")
     assert format_row(COLUMNS, ["none top10", "query_val_phone", "15", "12.3", "100.0"]) == (

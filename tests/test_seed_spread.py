@@ -1,34 +1,62 @@
-"""The spread of the main job's numbers over seeds: mean and range of each cell."""
+"""The spread of the main job's numbers over seeds: mean, range and t interval of each cell,
+from results.json files or by running the main job once per seed."""
 import json
 
+import numpy as np
 import pytest
 
 from gcsa_hloc.errors import UserError
-from pipelines import seed_spread
+from pipelines import lamar_localize, seed_spread
 
 
-def results(path, top1, map10, extra=False):
-    """A results.json of one run: gcsa on the phone queries (and `none` when `extra`)."""
+def entry(top1, map10):
+    """One re-ranker's results on the phone queries."""
     loc = {"num_queries": 10, "top1": {"1deg_10cm": top1 / 2, "5deg_1m": top1},
            "top10": {"1deg_10cm": 1.0, "5deg_1m": 2.0}}
-    entry = {"localization": {"phone": loc}, "retrieval": {"phone": {"map@10": map10},
-                                                          "all": {"map@10": map10}}}
-    rerankers = {"gcsa": entry, **({"none": entry} if extra else {})}
+    return {"localization": {"phone": loc},
+            "retrieval": {"phone": {"map@10": map10, "recall@10": 80.0},
+                          "all": {"map@10": map10, "recall@10": 80.0}}}
+
+
+def results(path, top1, map10, none=None):
+    """A results.json of one run: gcsa on the phone queries (and `none` with its top1)."""
+    rerankers = {"gcsa": entry(top1, map10), **({"none": entry(none, 20.0)} if none else {})}
     path.write_text(json.dumps({"scene": "s", "rerankers": rerankers}))
     return path
 
 
-def test_mean_and_range_over_runs(tmp_path, capsys):
-    paths = [results(tmp_path / "a.json", 70.0, 50.0, extra=True),
+def test_mean_range_and_interval_over_runs(tmp_path, capsys):
+    paths = [results(tmp_path / "a.json", 70.0, 50.0, none=20.0),
              results(tmp_path / "b.json", 71.7, 56.0), results(tmp_path / "c.json", 65.0, 53.0)]
     table = seed_spread.main(paths, tmp_path / "spread.json")
     assert set(table) == {"gcsa"}  # `none` is in one run only
     top1 = table["gcsa"]["phone"]["top1 5°/1m"]
-    assert top1 == pytest.approx({"mean": 68.9, "min": 65.0, "max": 71.7})
-    assert table["gcsa"]["phone"]["mAP@10"] == pytest.approx({"mean": 53.0, "min": 50.0,
-                                                             "max": 56.0})
-    assert "68.9 [65.0, 71.7]" in capsys.readouterr().out
-    assert json.loads((tmp_path / "spread.json").read_text()) == json.loads(json.dumps(table))
+    half = 4.303 * np.std([70.0, 71.7, 65.0], ddof=1) / np.sqrt(3)  # t, 2 degrees of freedom
+    assert top1.pop("ci95") == pytest.approx([68.9 - half, 68.9 + half])
+    assert top1 == pytest.approx({"mean": 68.9, "min": 65.0, "max": 71.7,
+                                  "std": np.std([70.0, 71.7, 65.0], ddof=1)})
+    assert table["gcsa"]["phone"]["mAP@10"]["ci95"] == pytest.approx([53 - 4.303 * 3 / np.sqrt(3),
+                                                                      53 + 4.303 * 3 / np.sqrt(3)])
+    assert set(table["gcsa"]["phone"]) == {*seed_spread.CELLS, "mAP@10", "R@10"}
+    assert table["gcsa"]["all"]["R@10"]["ci95"] == [80.0, 80.0]
+    assert f"68.9 ±{half:.1f} [65.0, 71.7]" in capsys.readouterr().out
+    on_disk = json.loads((tmp_path / "spread.json").read_text())
+    assert on_disk["gcsa"]["phone"]["mAP@10"] == table["gcsa"]["phone"]["mAP@10"]
+    assert set(on_disk["gcsa"]["phone"]["top1 5°/1m"]) == {"mean", "min", "max", "std", "ci95"}
+
+
+def test_differences_to_none_are_paired_by_run(tmp_path):
+    """gcsa - none run by run: the runs' common offset cancels, so the difference's interval
+    is narrower than either method's."""
+    paths = [results(tmp_path / f"{i}.json", 60.0 + x, 50.0, none=30.0 + x + d)
+             for i, (x, d) in enumerate([(0, 0), (10, 1), (-8, -1), (4, 0)])]
+    table = seed_spread.main(paths)
+    diff = table["gcsa - none"]["phone"]["top1 5°/1m"]
+    assert diff["mean"] == pytest.approx(30.0) and diff["min"] == 29.0 and diff["max"] == 31.0
+    gcsa = table["gcsa"]["phone"]["top1 5°/1m"]
+    assert np.diff(diff["ci95"])[0] < np.diff(gcsa["ci95"])[0] / 5
+    assert table["gcsa - none"]["phone"]["mAP@10"]["mean"] == pytest.approx(30.0)
+    assert "+30.0 ±" in seed_spread.format_spread(table)
 
 
 def test_runs_without_a_common_cell_are_refused(tmp_path):
@@ -37,3 +65,78 @@ def test_runs_without_a_common_cell_are_refused(tmp_path):
     b.write_text(json.dumps({"rerankers": {}}))
     with pytest.raises(UserError, match="in common"):
         seed_spread.main([a, b])
+
+
+@pytest.fixture
+def fake_main_job(monkeypatch):
+    """The main job replaced by one that writes a results.json to its --json (top-1 70 + seed);
+    the argument lists it was called with."""
+    calls = []
+
+    def main(argv):
+        calls.append(argv)
+        args = lamar_localize.parse_args(argv)
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        return results(args.json, 70.0 + args.seed + 2 * args.train_seed, 50.0, none=20.0)
+
+    monkeypatch.setattr(lamar_localize, "main", main)
+    return calls
+
+
+def test_seeds_run_the_main_job_once_per_seed(tmp_path, fake_main_job, capsys):
+    out = tmp_path / "outputs"
+    table = seed_spread.cli(["--seeds", "0", "1", "2", "--", "--outputs", str(out),
+                             "--reranker", "none", "gcsa"])
+    jsons = [out / "results" / f"synthetic-default-seed{s}" / "results.json" for s in range(3)]
+    assert fake_main_job == [["--outputs", str(out), "--reranker", "none", "gcsa", "--seed",
+                              str(s), "--json", str(path)] for s, path in zip(range(3), jsons)]
+    assert table["gcsa"]["phone"]["top1 5°/1m"]["mean"] == pytest.approx(71.0)
+    assert table["gcsa - none"]["phone"]["top1 5°/1m"]["mean"] == pytest.approx(51.0)
+    written = out / "results" / "spread-synthetic-default-seeds0-1-2.json"
+    assert json.loads(written.read_text()) == json.loads(json.dumps(table))
+    assert "71.0 ±2.5 [70.0, 72.0]" in capsys.readouterr().out
+    scene = tmp_path / "CAB"
+    seed_spread.cli(["--seeds", "3", "4", "--output", str(tmp_path / "s.json"), "--",
+                     "--outputs", str(out), "--scene_dir", str(scene), "--json",
+                     str(tmp_path / "r{seed}" / "results.json")])
+    assert [c[-1] for c in fake_main_job[3:]] == [str(tmp_path / f"r{s}" / "results.json")
+                                                  for s in (3, 4)]
+    assert (tmp_path / "s.json").exists()
+
+
+def test_train_seeds_run_the_main_job_once_per_training_seed(tmp_path, fake_main_job):
+    out = tmp_path / "outputs"
+    table = seed_spread.cli(["--train_seeds", "0", "1", "--", "--outputs", str(out), "--seed",
+                             "3"])
+    results_dir = out / "results" / "synthetic-default-seed3"
+    assert [c[-3:-2] for c in fake_main_job] == [["0"], ["1"]]
+    assert [c[-1] for c in fake_main_job] == [
+        str(results_dir / f"train-seed{s}" / "results.json") for s in (0, 1)]
+    assert table["gcsa"]["phone"]["top1 5°/1m"]["mean"] == pytest.approx(74.0)
+    assert (out / "results" / "spread-synthetic-default-seed3-train_seeds0-1.json").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--seeds", "0"], "at least two different seeds"),
+    (["--seeds", "0", "0", "1"], "at least two different seeds"),
+    (["--seeds", "0", "-1"], "--seeds must be >= 0"),
+    (["--seeds", "0", "1", "--", "--seed", "3"], "--seeds sets it"),
+    (["--seeds", "0", "1", "--", "--json", "r.json"], "put {seed} in it"),
+    (["--train_seeds", "0", "1", "--", "--train_seed", "3"], "--train_seeds sets it"),
+    (["--train_seeds", "2"], "at least two different seeds"),
+])
+def test_seeds_refused_before_any_run(argv, message, fake_main_job, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        seed_spread.cli(argv)
+    assert str(exit_info.value).startswith("error: ") and message in str(exit_info.value)
+    assert fake_main_job == []
+
+
+def test_modes_are_not_mixed(tmp_path, fake_main_job):
+    a = results(tmp_path / "a.json", 70.0, 50.0)
+    for argv in ([str(a), str(a), "--seeds", "0", "1"], [str(a), str(a), "--", "--preset", "x"],
+                 []):
+        with pytest.raises(SystemExit) as exit_info:
+            seed_spread.cli(argv)
+        assert exit_info.value.code == 2  # argparse's usage error
+    assert fake_main_job == []

@@ -152,3 +152,18 @@ def test_loader_errors(tiny_side, tmp_path):
     with pytest.raises(ValueError, match="scene"):
         side_info.main(None, tmp_path / "x.h5")
     assert not (tmp_path / "x.h5").exists()
+
+
+def test_shuffled_query_radio_is_a_seeded_permutation():
+    from gcsa_hloc.side_info import shuffle_radio
+
+    entries = {f"q{i}": {"radio": np.full(3, float(i))} for i in range(20)}
+    entries["map"] = {"radio": np.zeros(3)}
+    names = [f"q{i}" for i in range(20)]
+    shuffle_radio(entries, names, seed=1)
+    got = [float(entries[n]["radio"][0]) for n in names]
+    assert sorted(got) == list(range(20)) and got != list(range(20))
+    assert float(entries["map"]["radio"][0]) == 0.0  # only the named images move
+    again = {f"q{i}": {"radio": np.full(3, float(i))} for i in range(20)}
+    shuffle_radio(again, names, seed=1)
+    assert [float(again[n]["radio"][0]) for n in names] == got

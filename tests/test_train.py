@@ -20,7 +20,7 @@ D = 16
 CONF = {**train_conf.CONFS["cpu"], "K1": 15, "proj_dim": 8, "epochs1": 4, "K": 15, "L": 15,
         "output_dim": 32, "num_heads": 2, "epochs": 3, "batch_size": 16, "lr": 1e-2,
         "input_dropout": 0.0, "attn_dropout": 0.0, "radio_dropout": 0.0,
-        "affinities": ["radio"], "val_batch_size": 64}
+        "affinities": ["radio"], "val_batch_size": 64, "average_epochs": 0}
 
 
 def make_toy(root: Path, labels_fn=None, seed=0, M=240, clusters=24, N=40):
@@ -122,6 +122,25 @@ def test_training_raises_map_and_writes_reference_checkpoints(toy, side_from_clu
         assert names == {f"epoch_{e:03d}.pt" for e in range(1, epochs + 1)} | {"best.pt", "last.pt"}
     # a rerun with the same conf does nothing; the saved model re-ranks like the trained one
     assert _run(toy, toy / "out") == final
+
+
+def test_average_epochs_gives_the_mean_of_the_last_epochs(toy, side_from_clusters):
+    conf = {**CONF, "epochs1": 2, "epochs": 3, "average_epochs": 2, "ensemble": 2}
+    final = _run(toy, toy / "out", conf)
+    stage2 = toy / "out" / "stage2"
+    epochs = [read_checkpoint(stage2 / f"epoch_{e:03d}.pt")["model"] for e in (2, 3)]
+    ckpt = read_checkpoint(final)
+    assert ckpt["averaged_epochs"] == [2, 3] and ckpt["num_members"] == 2
+    assert "members.0.layers.0.mlp.0.weight" in ckpt["model"]
+    assert read_checkpoint(toy / "out" / "stage1" / "averaged.pt")["averaged_epochs"] == [1, 2]
+    for key, value in ckpt["model"].items():
+        torch.testing.assert_close(value, (epochs[0][key] + epochs[1][key]) / 2)
+    key = "layers.0.mlp.0.weight"
+    assert not torch.equal(ckpt["model"][key], epochs[1][key])
+    assert 0 < ckpt["val_map10"] <= 1  # validated as the mean model
+    # more epochs to average than the stage has: all of them
+    conf = {**conf, "epochs": 2, "average_epochs": 5}
+    assert read_checkpoint(_run(toy, toy / "out5", conf))["averaged_epochs"] == [1, 2]
 
 
 def test_resume_after_interruption_matches_uninterrupted_run(toy, side_from_clusters, monkeypatch):
@@ -227,8 +246,10 @@ STORED_TINY = {
     "input_dropout1": 0.2, "weight_decay1": 0.0, "epochs1": 2, "K": 15, "L": 15,
     "output_dim": 32, "num_heads": 2, "num_layers": 1, "input_dropout": 0.1, "attn_dropout": 0.1,
     "radio_dropout": 0.3, "weight_decay": 1e-4, "epochs": 3, "query_radio_dropout": 0.15,
+    "ensemble": 1,
     "lr": 1e-3, "lr_decay": 0.9, "batch_size": 32, "num_bins": 20, "self_positive": True,
-    "amp": False, "seed": 0, "val_batch_size": 256, "csa_temperature": 2.0, "csa_alpha": 0.5,
+    "amp": False, "seed": 0, "val_batch_size": 256, "average_epochs": 0, "csa_temperature": 2.0,
+    "csa_alpha": 0.5,
 }
 
 

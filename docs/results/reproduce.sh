@@ -1,37 +1,34 @@
 #!/usr/bin/env bash
-# Regenerates every table and time of the README, in this order; run it from the repository
-# root with the package installed (pip install -e .):
+# Regenerates the README's result tables, in this order; run it from the repository root with
+# the package installed (pip install -e .):
 #
 #   bash docs/results/reproduce.sh 2>&1 | tee docs/results/reproduce.log
 #
-# docs/results/reproduce.log is the log behind the README's figures. Steps already in
-# outputs/ are reused (the main job's "Time per step" then shows only what was computed):
-# for the cold times, start from an empty outputs/ (about 70 minutes on 2 CPU cores).
+# docs/results/reproduce.log is the log behind the README's figures. Steps already in the
+# outputs folder ($OUTPUTS, default outputs/) are reused; from an empty one this takes about
+# 80 minutes on 2 CPU cores (each scene seed's features and LightGlue matching dominate).
 set -euo pipefail
+OUT=${OUTPUTS:-outputs}
 TIMEFORMAT="wall time: %1R s"
 run() { echo; echo "\$ $*"; time "$@"; }
-echo "reproduce.sh on $(hostname), $(date -u +%Y-%m-%dT%H:%MZ), $(nproc) cores, commit $(git rev-parse --short HEAD 2>/dev/null || echo '?')"
+echo "reproduce.sh on $(hostname), $(date -u +%Y-%m-%dT%H:%MZ), $(nproc) cores, torch CPU" \
+     "kernels $(python -c 'import torch; print(torch.backends.cpu.get_cpu_capability())')," \
+     "commit $(git rev-parse --short HEAD 2>/dev/null || echo '?')"
+MAIN=(--outputs "$OUT" --reranker none gcsa --no_pictures)
 
-# 1. The README's first command (cold when outputs/ is empty), then every re-ranker + oracle.
-run python -m pipelines.lamar_localize --reranker none gcsa --no_pictures
-run python -m pipelines.lamar_localize --reranker all --oracle
-run python -m pipelines.compare_rerankers --results outputs/results/synthetic-default-seed0/results.json
+# 1. The headline: the main job on 5 scene seeds (each its own scene, labels, RANSAC).
+run python -m pipelines.seed_spread --seeds 0 1 2 3 4 -- "${MAIN[@]}"
 
-# 2. The same command with seeds 1 and 2 (each its own scene, labels, training, RANSAC): spread.
-for seed in 1 2; do
-    run python -m pipelines.lamar_localize --reranker none gcsa --seed "$seed" --no_pictures
-done
-run python -m pipelines.seed_spread outputs/results/synthetic-default-seed{0,1,2}/results.json \
-    --output outputs/results/seed-spread.json
+# 2. Training stability: the default scene (seed 0), 5 training seeds, all else shared.
+run python -m pipelines.seed_spread --train_seeds 0 1 2 3 4 -- "${MAIN[@]}"
 
-# 3. A scene the defaults were not tuned on: another seed and 4 floors.
-scene=datasets/synth-seed1-floors4
-[ -d "$scene/sessions" ] || run python -m gcsa_hloc.synthetic --output "$scene" --preset default \
-    --seed 1 --floors 4
-run python -m pipelines.lamar_localize --scene_dir "$scene" --reranker all --oracle
+# 3. The same on a scene the defaults were not tuned on: another seed and 4 floors.
+scene=$OUT/scenes/synth-seed1-floors4
+[ -d "$scene/sessions" ] || run python -m gcsa_hloc.synthetic --output "$scene" \
+    --preset default --seed 1 --floors 4
+run python -m pipelines.seed_spread --train_seeds 0 1 2 3 4 -- "${MAIN[@]}" --scene_dir "$scene"
 
-# 4. The hloc drop-in on the default scene exported to hloc's layout.
-[ -d datasets/hloc-synth ] || run python -m gcsa_hloc.hloc_export \
-    --scene outputs/scenes/synthetic-default-seed0 --output datasets/hloc-synth
-run python -m pipelines.hloc_example --dataset datasets/hloc-synth --outputs outputs/hloc-synth \
-    --reranker none gcsa --num_loc 1 10 --matcher mnn
+# 4. Another processor's kernels: torch's portable CPU code instead of AVX2 changes local
+#    features and everything after them (own outputs folder: the cache cannot tell).
+ATEN_CPU_CAPABILITY=default run python -m pipelines.lamar_localize --outputs "$OUT-aten-default" \
+    --reranker none gcsa --no_pictures

@@ -22,6 +22,22 @@ from ..model import is_official, load_checkpoint
 from .base import Reranker, order_by
 
 
+def report_heldout(path: Path, heldout: dict | None) -> None:
+    """Log the held-out mAP@10 gain a checkpoint records (`pipelines.train_from_sfm`), with a
+    warning where it is negative or its interval includes zero: then GCSA is not shown to help
+    on this map."""
+    if not heldout:
+        return
+    low, high = heldout["gain_ci95"]
+    text = (f"Checkpoint {path}: held-out mAP@10 {heldout['map10_none']:.1f} -> "
+            f"{heldout['map10_gcsa']:.1f}, gain {heldout['gain']:+.1f} [{low:+.1f}, {high:+.1f}] "
+            f"on {heldout['queries']} queries of a place held out from training")
+    if heldout["gain"] <= 0 or low <= 0:
+        logger.warning(f"{text}: GCSA is not shown to help here; compare with --reranker none.")
+    else:
+        logger.info(text + ".")
+
+
 class GCSAReranker(Reranker):
     """GCSA from a checkpoint; conf "affinity" (optional) pins the expected affinity list."""
 
@@ -57,6 +73,7 @@ class GCSAReranker(Reranker):
             logger.warning("Checkpoint %s uses no side affinities: gcsa re-ranks from the "
                            "descriptors alone (as csa).", self.checkpoint)
         self.affinity_conf = self.trained_affinity_conf(ckpt, is_official(ckpt))
+        report_heldout(self.checkpoint, ckpt.get("heldout"))
         self.needs = tuple(sorted({NEEDS[a][0] for a in self.affinity}))
         self.needs_query_side = any(NEEDS[a][1] == "all" for a in self.affinity)
         self.min_candidates = max(self.model.K, self.model.L)

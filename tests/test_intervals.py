@@ -1,0 +1,117 @@
+"""Bootstrap intervals over query frames and t intervals over seeds (gcsa_hloc.intervals)."""
+import numpy as np
+import pytest
+
+from gcsa_hloc.intervals import (DRAWS, bootstrap_means, mean_interval, paired_differences,
+                                 paired_interval, resample_counts, seed_interval, unit_codes)
+
+
+def width(interval) -> float:
+    return interval.high - interval.low
+
+
+def test_interval_covers_the_mean_and_shrinks_with_more_units():
+    rng = np.random.default_rng(0)
+    small, large = rng.random(30) < 0.6, rng.random(300) < 0.6
+    a, b = mean_interval(small, np.arange(30)), mean_interval(large, np.arange(300))
+    assert a.value == small.mean() and b.value == large.mean()
+    assert a.low < a.value < a.high and b.low < b.value < b.high
+    assert width(b) < width(a) / 2  # ~ 1 / sqrt(10) as wide
+    assert mean_interval(small, np.arange(30)) == a  # a fixed seed: the same interval
+    draws = bootstrap_means(small, np.arange(30))
+    np.testing.assert_array_equal(draws, bootstrap_means(small, np.arange(30)))
+    assert not np.array_equal(draws, bootstrap_means(small, np.arange(30), seed=1))
+
+
+def test_interval_covers_the_true_share_about_95_times_in_100():
+    rng = np.random.default_rng(1)
+    hits = [(iv.low <= 0.3 <= iv.high)
+            for iv in (mean_interval(rng.random(60) < 0.3, np.arange(60), seed=s)
+                       for s in range(200))]
+    assert 0.88 <= np.mean(hits) <= 0.99
+
+
+def test_rig_cameras_are_resampled_together():
+    """Two cameras per rig frame that succeed or fail together: resampling frames is resampling
+    the frame outcomes (exactly, the same draws), and wider than resampling the cameras as if
+    they were independent queries."""
+    frames = np.random.default_rng(2).random(20) < 0.5
+    cameras = np.repeat(frames, 2)
+    by_frame = mean_interval(cameras, np.repeat(np.arange(20), 2))
+    assert by_frame == mean_interval(frames, np.arange(20))
+    by_camera = mean_interval(cameras, np.arange(40))
+    assert by_camera.value == by_frame.value
+    assert width(by_frame) > 1.2 * width(by_camera)
+
+
+def test_units_given_as_rows_of_ids():
+    """(session, timestamp, rig) rows are units as integer codes are, in any item order."""
+    rows = np.array([("hl", "100", "rig"), ("phone", "7", "cam"), ("hl", "100", "rig"),
+                     ("hl", "200", "rig")])
+    codes, count = unit_codes(rows)
+    assert count == 3 and codes[0] == codes[2] and len(set(codes[[0, 1, 3]])) == 3
+    values = np.array([1.0, 0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(bootstrap_means(values, rows), bootstrap_means(values, codes))
+
+
+def test_resample_counts_draw_every_unit_set_alike():
+    counts = resample_counts(7)
+    assert counts.shape == (DRAWS, 7) and (counts.sum(1) == 7).all()
+    assert resample_counts(7) is counts and not counts.flags.writeable
+    assert counts.mean() == pytest.approx(1.0, abs=0.02)
+
+
+def test_interval_contains_its_value_where_percentiles_alone_would_not():
+    """A constant whose resampled means round differently, and a ratio of unequal units."""
+    third = np.full(9, 1 / 3)
+    iv = mean_interval(third, np.arange(9))
+    assert iv.low <= iv.value <= iv.high
+    values, units = np.array([1, 1, 1, 1, 1, 0, 0, 0.0]), np.array([0, 0, 0, 0, 0, 1, 2, 3])
+    iv = mean_interval(values, units)
+    assert iv.low <= iv.value == 5 / 8 <= iv.high
+    assert np.isnan(mean_interval(np.zeros(0), np.zeros(0)).value)
+
+
+def test_paired_difference_is_narrower_than_unpaired_for_correlated_methods():
+    """Two methods that agree on most queries: the paired bootstrap sees only their
+    disagreements; resampling each on its own sees the spread between queries too."""
+    rng = np.random.default_rng(3)
+    none = rng.random(200) < 0.5
+    better = none | (rng.random(200) < 0.1)
+    units = np.arange(200)
+    paired = paired_interval(better, none, units)
+    assert paired.value == pytest.approx(better.mean() - none.mean())
+    assert 0 < paired.low <= paired.value <= paired.high
+    unpaired = np.quantile(bootstrap_means(better, units, seed=1) - bootstrap_means(none, units),
+                           [0.025, 0.975])
+    assert width(paired) < 0.6 * (unpaired[1] - unpaired[0])
+    assert unpaired[0] < 0  # the unpaired interval cannot tell them apart
+    with pytest.raises(ValueError, match="shape"):
+        paired_interval(better, none[:-1], units)
+
+
+def test_paired_differences_of_nested_results():
+    units = np.arange(4)
+    a = {"phone": {"top1": {"5deg_1m": (np.array([1, 1, 1, 0.0]), units)},
+                   "map@10": (np.array([0.5, 0.5, 1, 1]), units)}, "extra": {}}
+    b = {"phone": {"top1": {"5deg_1m": (np.array([0, 1, 1, 0.0]), units)}}}
+    out = paired_differences(a, b, 100)
+    assert set(out) == {"phone"} and set(out["phone"]) == {"top1"}  # shared leaves only
+    cell = out["phone"]["top1"]["5deg_1m"]
+    assert cell["value"] == pytest.approx(25.0)
+    assert 0 <= cell["ci95"][0] <= 25.0 <= cell["ci95"][1] <= 75.0
+    b["phone"]["top1"]["5deg_1m"] = (b["phone"]["top1"]["5deg_1m"][0], units[::-1])
+    with pytest.raises(ValueError, match="different items"):
+        paired_differences(a, b)
+
+
+def test_seed_interval_is_students_t():
+    iv = seed_interval([1.0, 2.0, 3.0, 4.0, 5.0])
+    half = 2.776 * np.std([1, 2, 3, 4, 5], ddof=1) / np.sqrt(5)
+    assert iv.value == 3.0 and iv.low == pytest.approx(3 - half) and iv.high == pytest.approx(
+        3 + half)
+    many = np.random.default_rng(4).normal(size=40)
+    assert width(seed_interval(many)) == pytest.approx(2 * 1.96 * many.std(ddof=1) / np.sqrt(40))
+    assert width(seed_interval([1.0, 3.0])) == pytest.approx(2 * 12.706)  # sd sqrt(2), n 2
+    one = seed_interval([7.0])
+    assert one.value == 7.0 and np.isnan(one.low) and np.isnan(one.high)
