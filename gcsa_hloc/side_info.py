@@ -370,7 +370,6 @@ def load_side_info(path: Path | str, names: Sequence[str]) -> SideInfo:
     )
 
 
-@command
 def shuffle_radio(entries: dict[str, dict], names: Sequence[str], seed: int) -> None:
     """Permute the radio descriptors of the images `names` among them (seeded), in place."""
     order = np.random.default_rng(seed).permutation(len(names))
@@ -381,6 +380,7 @@ def shuffle_radio(entries: dict[str, dict], names: Sequence[str], seed: int) -> 
                    len(names))
 
 
+@command
 def cli(argv: Sequence[str] | None = None) -> None:
     """Command line entry point; bad input exits non-zero with one message, no output file."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

@@ -42,7 +42,7 @@ from . import logger, synthetic  # noqa: E402
 from .capture import Capture, ImageRecord  # noqa: E402
 from .errors import (  # noqa: E402
     UnknownNameError, about, UserError, command, existing_dir, existing_file, output_file, positive)
-from .evaluate import pose_errors, ranked_relevance  # noqa: E402
+from .evaluate import pose_errors, ranked_relevance, retrieval_per_query  # noqa: E402
 from .features import read_image  # noqa: E402
 from .io import (atomic_path, pairs_to_retrieval, read_global_descriptors, read_keypoints,
                  read_matches, read_pairs, read_results)  # noqa: E402
@@ -63,10 +63,12 @@ MAX_LINES = 60  # match lines drawn per kind (inlier / not), so that the images 
 
 # ----------------------------------------------------------------------------- selection
 def ap_at_k(rel: np.ndarray, num_pos: np.ndarray, k: int) -> np.ndarray:
-    """Per-query AP@k (Q,) of ranked relevance (Q, >= k), as `evaluate.retrieval_metrics`."""
-    rel = rel[:, :k].astype(np.float64)
-    prec_rel = np.cumsum(rel, 1) / np.arange(1, k + 1) * rel
-    return prec_rel.sum(1) / np.maximum(np.minimum(num_pos, k), 1)
+    """Per-query AP@k (Q,) of ranked relevance (Q, >= k), as `evaluate.retrieval_metrics`;
+    0 for a query without any relevant image."""
+    keep, values = retrieval_per_query(rel[:, :k], num_pos, map_ks=(k,), recall_ks=())
+    ap = np.zeros(len(rel))
+    ap[keep] = values[f"mAP@{k}"]
+    return ap
 
 
 def select_examples(labels: Mapping[str, np.ndarray], ranked_a: Mapping[str, Sequence[str]],
