@@ -221,11 +221,16 @@ class GCSA(Refiner):
         a = self.affinity_features(x, affinities)
         return [self.refine(a), *(member.refine(a) for member in self.members)]
 
+    def member_scores(self, desc: Tensor, affinities: Sequence[Tensor] = ()) -> list[Tensor]:
+        """Per member, the cosine similarity (B, K) of each top-K candidate with the refined
+        query (what the AP loss of each member reads)."""
+        return [(out[:, 1:] @ out[:, :1].transpose(1, 2)).squeeze(-1)
+                for out in self.member_outputs(desc, affinities)]
+
     def scores(self, desc: Tensor, affinities: Sequence[Tensor] = ()) -> Tensor:
         """Cosine similarity (B, K) of each of the top K candidates with the refined query,
         averaged over the members of an ensemble."""
-        scores = [(out[:, 1:] @ out[:, :1].transpose(1, 2)).squeeze(-1)
-                  for out in self.member_outputs(desc, affinities)]
+        scores = self.member_scores(desc, affinities)
         return scores[0] if len(scores) == 1 else torch.stack(scores).mean(0)
 
     @torch.no_grad()

@@ -288,8 +288,8 @@ def main(
             entry.update(pose_entry(T))
         logger.info("Side info: %d database poses from %s.", rec.num_reg_images(), db_model)
     if shuffle_query_radio is not None:
-        shuffle_radio(entries, [n for s in loaded if s.is_query for n in
-                                (r.name for r in s.query_images())], shuffle_query_radio)
+        shuffle_radio(entries, [r.name for s in loaded if s.is_query for r in s.query_images()],
+                      shuffle_query_radio)
     write_side_info(output, entries, vocabulary, window_s)
     logger.info("Wrote side information of %d images (%d radio sources) to %s.",
                 len(entries), len(vocabulary), output)

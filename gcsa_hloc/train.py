@@ -123,9 +123,8 @@ class Objective(nn.Module):
             with torch.no_grad():
                 target = self.model.affinity_features(self.model.project(desc), affinities)
             return self.csa(out, target, labels)
-        losses = [ap_loss((x[:, 1:] @ x[:, :1].transpose(1, 2)).squeeze(-1), labels,
-                          self.num_bins, self.self_positive)
-                  for x in self.model.member_outputs(desc, affinities)]
+        losses = [ap_loss(scores, labels, self.num_bins, self.self_positive)
+                  for scores in self.model.member_scores(desc, affinities)]
         return losses[0] if len(losses) == 1 else torch.stack(losses).mean()
 
 
