@@ -34,7 +34,7 @@ from torch import Tensor
 from . import logger
 from .capture import Capture, ImageRecord, RadioMeasurements
 from .errors import (
-    FormatError, UnknownNameError, UserError, command, existing_dir, output_file,
+    FormatError, UnknownNameError, UserError, command, existing_dir, output_file, positive,
 )
 from .geometry import camera_heading, invert_pose
 from .io import opened_h5, read_model, write_h5
@@ -248,6 +248,7 @@ def main(
     if not (math.isfinite(window_s) and window_s >= 0):
         raise UserError(f"--window_s must be a finite number >= 0, not {window_s}.")
     output_file("--output", output)
+    positive("--shuffle_query_radio", shuffle_query_radio, zero=True)
     entries: dict[str, dict] = {}
     vocabulary: list[str] = []
     loaded = []

@@ -167,3 +167,12 @@ def test_shuffled_query_radio_is_a_seeded_permutation():
     again = {f"q{i}": {"radio": np.full(3, float(i))} for i in range(20)}
     shuffle_radio(again, names, seed=1)
     assert [float(again[n]["radio"][0]) for n in names] == got
+
+
+def test_a_negative_shuffle_seed_is_one_line(tmp_path, tiny_scene):
+    from gcsa_hloc import side_info
+
+    with pytest.raises(SystemExit, match=r"^error: --shuffle_query_radio must be >= 0"):
+        side_info.cli(["--scene_dir", str(tiny_scene), "--output", str(tmp_path / "s.h5"),
+                       "--shuffle_query_radio", "-1"])
+    assert not (tmp_path / "s.h5").exists()
