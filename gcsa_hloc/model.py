@@ -46,23 +46,26 @@ CONSTRUCTOR_ARGS = (
 
 
 class InputDropout(nn.Module):
-    """Dropout of the input descriptors. On the CPU its mask takes 16 random bits per entry,
-    four entries per 64-bit draw (p rounded to 1/65536): several times cheaper than torch's
-    serial Bernoulli draw on the large (batch, 1+N, D) input. On CUDA it is `F.dropout`."""
+    """Dropout of the input descriptors. On the CPU its mask takes 8 random bits per entry,
+    eight entries per 64-bit draw (p rounded to 1/256): several times cheaper than torch's
+    serial Bernoulli draw on the large (batch, 1+N, D) input. On CUDA it is `F.dropout`.
+    `rescale=False` leaves the kept entries unscaled, for an input that is L2-normalised next
+    (W the identity), where the 1/(1-p) factor cancels."""
 
-    def __init__(self, p: float = 0.0):
+    def __init__(self, p: float = 0.0, rescale: bool = True):
         super().__init__()
-        self.p = p
+        self.p, self.rescale = p, rescale
 
     def forward(self, x: Tensor) -> Tensor:
         if not self.training or self.p == 0:
             return x
-        if x.device.type != "cpu" or x.shape[-1] % 4:
+        if x.device.type != "cpu" or x.shape[-1] % 8:
             return F.dropout(x, self.p, True)
-        bits = torch.empty((*x.shape[:-1], x.shape[-1] // 4), dtype=torch.int64,
+        bits = torch.empty((*x.shape[:-1], x.shape[-1] // 8), dtype=torch.int64,
                            device=x.device).random_(-2**63, None)  # the full 64-bit range
-        keep = bits.view(torch.int16).view(x.shape) >= -2**15 + round(self.p * 2**16)
-        return torch.where(keep, x, 0.0).mul_(1 / (1 - self.p))
+        dropped = min(round(self.p * 256), 255)  # p < 1 keeps some entries
+        out = torch.where(bits.view(torch.uint8).view(x.shape) >= dropped, x, 0.0)
+        return out.mul_(256 / (256 - dropped)) if self.rescale else out
 
 
 class AttentionalLayer(nn.Module):
@@ -144,7 +147,7 @@ class GCSA(Refiner):
             **({"num_members": num_members} if num_members > 1 else {}),
         )
         self.K, self.L, self.input_dim, self.aff_dim = K, L, input_dim, aff_dim
-        self.input_dropout = InputDropout(input_dropout_p)
+        self.input_dropout = InputDropout(input_dropout_p, rescale=input_dim != proj_dim)
         self.input_proj = (
             nn.Identity() if input_dim == proj_dim else nn.Linear(input_dim, proj_dim)
         )

@@ -54,9 +54,9 @@ CONFS: dict[str, dict[str, Any]] = {
         "K": 63, "L": 63, "output_dim": 128, "num_heads": 4,
         "input_dropout": 0.2, "attn_dropout": 0.2, "radio_dropout": 0.3, "weight_decay": 0.05,
         "query_radio_dropout": 0.15, "epochs": 14, "lr": 1e-3, "amp": False,
-        # an ensemble of 3, each member the mean of its epochs 12-14: retraining gives a model
+        # an ensemble of 4, each member the mean of its epochs 12-14: retraining gives a model
         # of the same quality (docs/training-stability.md)
-        "average_epochs": 3, "ensemble": 3,
+        "average_epochs": 3, "ensemble": 4,
     },
     # maps of under ~100 images (the tiny preset: 27 training queries) on the CPU: the cpu conf
     # with small batches and enough epochs to converge, still seconds

@@ -130,16 +130,30 @@ def test_input_dropout_drops_p_of_every_entry_and_keeps_the_mean():
     dropout = InputDropout(0.3).train()
     x = torch.rand(16, 65, 4096) + 0.5
     y = dropout(x)
-    dropped = (y == 0).view(16, 65, 1024, 4).double()
-    # each of the four 16-bit lanes of a 64-bit draw drops p (a draw short of 64 bits would
-    # never drop in its top lane)
-    torch.testing.assert_close(dropped.mean((0, 1, 2)), torch.full((4,), 0.3, dtype=torch.float64),
-                               atol=2e-3, rtol=0)
+    dropped = (y == 0).view(16, 65, 512, 8).double()
+    # each of the eight 8-bit lanes of a 64-bit draw drops p, rounded to 1/256 (a draw short
+    # of 64 bits would never drop in its top lane)
+    p = round(0.3 * 256) / 256
+    torch.testing.assert_close(dropped.mean((0, 1, 2)), torch.full((8,), p, dtype=torch.float64),
+                               atol=3e-3, rtol=0)
     kept = y != 0
-    torch.testing.assert_close(y[kept], x[kept] / 0.7)
+    torch.testing.assert_close(y[kept], x[kept] / (1 - p))
     assert abs(float(y.mean() / x.mean()) - 1) < 2e-3
     assert torch.equal(dropout.eval()(x), x)
     assert not torch.equal(InputDropout(0.3).train()(x), y)  # a new mask per call
+
+
+def test_input_dropout_before_an_identity_w_leaves_the_kept_entries_as_they_are():
+    x = torch.rand(2, 9, 64) + 0.5
+    torch.manual_seed(0)
+    y = InputDropout(0.5, rescale=False).train()(x)
+    torch.manual_seed(0)
+    scaled = InputDropout(0.5).train()(x)
+    assert torch.equal(y != 0, scaled != 0)  # the same mask, unscaled
+    assert torch.equal(y[y != 0], x[y != 0])
+    torch.testing.assert_close(F.normalize(y, dim=-1), F.normalize(scaled, dim=-1))
+    assert not GCSA(64, 64, 24, 4, 4, 1, 4, 0, input_dropout_p=0.5).input_dropout.rescale
+    assert GCSA(64, 32, 24, 4, 4, 1, 4, 0, input_dropout_p=0.5).input_dropout.rescale
 
 
 def test_ensemble_shares_the_input_and_averages_its_members_scores(tmp_path):
