@@ -17,7 +17,7 @@ from helpers import shared_features  # noqa: E402
 
 @pytest.fixture(scope="module")
 def run(tiny_scene, tmp_path_factory):
-    """The pipeline with both pair generations (mnn matching, tiny training conf); the local
+    """The pipeline with both pair generations (mnn matching, small training conf); the local
     features come from the session's shared file (same conf), as an hloc rerun would find them."""
     root = tmp_path_factory.mktemp("hloc-example")
     dataset = hloc_export.main(tiny_scene, root / "dataset")
@@ -29,7 +29,7 @@ def run(tiny_scene, tmp_path_factory):
     shutil.copy(shared, outputs / f"{features.confs[features.DEFAULT_CONF]['output']}.h5")
     report = hloc_example.cli(
         ["--dataset", str(dataset), "--outputs", str(outputs), "--reranker", "none", "gcsa",
-         "--matcher", "mnn", "--train_conf", "tiny", "--num_loc", "1", "10"])
+         "--matcher", "mnn", "--train_conf", "small", "--num_loc", "1", "10"])
     return dataset, outputs, report
 
 
@@ -41,10 +41,9 @@ def overall(report: dict, reranker: str, k: int, threshold: str = "5deg_1m") -> 
 
 
 # Lowest top-1 (5 deg, 1 m) recall each pair generation must reach on the 15 tiny queries.
-# gcsa's top 1 after 3 epochs of the tiny conf is a draw of its training: training seeds 0-5
-# gave 20.0, 46.7, 33.3, 46.7, 46.7 and 40.0 % (8c6b6f2; seed 0 is the one tested, 40 % with the
-# features of 2-thread convolutions before); 2 of 15 queries still tells it from a broken
-# re-ranker (~0). `none` has no training: 60 %.
+# gcsa trains with the `small` conf (converged, an ensemble of 3): 60.0 %, as `none`, with
+# training seed 0; the 3 epochs of the `tiny` conf gave 6.7-46.7 % from one draw of its
+# dropout mask or seed to the next. 2 of 15 queries still tells it from a broken re-ranker (~0).
 TOP1_FLOOR = {"none": 30.0, "gcsa": 13.3}
 
 
