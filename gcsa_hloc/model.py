@@ -49,8 +49,9 @@ class InputDropout(nn.Module):
     """Dropout of the input descriptors. On the CPU its mask takes 8 random bits per entry,
     eight entries per 64-bit draw (p rounded to 1/256): several times cheaper than torch's
     serial Bernoulli draw on the large (batch, 1+N, D) input. On CUDA it is `F.dropout`.
-    `rescale=False` leaves the kept entries unscaled, for an input that is L2-normalised next
-    (W the identity), where the 1/(1-p) factor cancels."""
+    `rescale=False` leaves the kept entries of the CPU mask unscaled, for an input that is
+    L2-normalised next (W the identity), where the 1/(1-p) factor cancels (`F.dropout` on CUDA
+    always scales, which the normalisation cancels alike)."""
 
     def __init__(self, p: float = 0.0, rescale: bool = True):
         super().__init__()
