@@ -15,7 +15,7 @@ import pytest
 SEEDS = (0, 1, 2)
 SCENE = {"floors": 3, "radioless_query_subsessions": 0}  # overrides of the tiny preset
 MAIN_ARGS = ["--reranker", "none", "gcsa", "--train_conf", "small", "--num_label_candidates",
-             "16", "--num_pairs_map", "5", "--no_pictures"]
+             "16", "--num_pairs_map", "5", "--num_loc", "1", "--no_pictures"]  # top 1 only
 MARGIN = 10.0  # points of pooled top-1 (5°, 1 m) recall GCSA must gain over none, seed mean
 
 
@@ -45,6 +45,7 @@ def gains(tmp_path_factory) -> dict[str, np.ndarray]:
 
 
 def test_gcsa_beats_retrieval_over_scene_seeds(gains):
+    print("gcsa - none, pooled top-1 (5°, 1 m), per seed:", gains)
     assert gains["radio"].mean() >= MARGIN, gains
 
 
