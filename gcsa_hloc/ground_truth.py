@@ -16,6 +16,8 @@ Candidates are the top-N database images by global-descriptor similarity
   `exclude_frames` (10) frames apart, frames numbered by the last digits of the file stem.
   A whole-sequence rule would remove every candidate of single-folder datasets (Aachen's
   `db/`); a window keeps revisits of a place later in the same recording as positives.
+  The `isolated` queries (the held-out place of `train_from_sfm`) lose their whole sequence
+  where the model has more than one: a real query comes from another recording than the map.
 Output `.npz` (reference layout plus names): `topk` (Q, N) int64 indices into `db_names`,
 `labels` (Q, N) bool, `num_pos` (Q,), `query_names` (Q,), `db_names` (M,), `scores` (Q, N)
 float32 Sampson scores, `similarity` (Q, N) float32 retrieval scores. `num_pos` counts the
@@ -36,7 +38,7 @@ from __future__ import annotations
 import argparse
 import re
 from pathlib import Path
-from typing import Mapping, Sequence
+from typing import Collection, Mapping, Sequence
 
 import numpy as np
 import pycolmap
@@ -351,18 +353,30 @@ def frame_ranks(names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
     return seq.astype(np.int64), (inverse - first).astype(np.int64)
 
 
-def neighbour_mask(query_names: Sequence[str], db_names: Sequence[str], max_frames: int
-                   ) -> InvalidFn:
+def neighbour_mask(query_names: Sequence[str], db_names: Sequence[str], max_frames: int,
+                   isolated: Collection[str] = ()) -> InvalidFn:
     """Mask of pairs from the same sequence at most `max_frames` frames apart
-    (`frame_ranks`): a training query must not learn from its own neighbouring frames."""
+    (`frame_ranks`): a training query must not learn from its own neighbouring frames. For the
+    `isolated` queries, every pair of their own sequence."""
     names = sorted(set(query_names) | set(db_names))
     seq, rank = map(torch.from_numpy, frame_ranks(names))
     index = {n: i for i, n in enumerate(names)}
     q = torch.tensor([index[n] for n in query_names], dtype=torch.long)
     d = torch.tensor([index[n] for n in db_names], dtype=torch.long)
     q_seq, d_seq, q_rank, d_rank = seq[q], seq[d], rank[q], rank[d]
+    whole = torch.tensor([n in isolated for n in query_names], dtype=torch.bool)
     return lambda qi, mi: ((q_seq[qi, None] == d_seq[None, mi])
-                           & ((q_rank[qi, None] - d_rank[None, mi]).abs() <= max_frames))
+                           & (((q_rank[qi, None] - d_rank[None, mi]).abs() <= max_frames)
+                              | whole[qi, None]))
+
+
+def model_queries(names: Sequence[str], max_queries: int | None, seed: int) -> list[str]:
+    """The model images `main_from_model` labels as queries: all, or a deterministic random
+    subset of `max_queries` (in name order)."""
+    if max_queries is None or max_queries >= len(names):
+        return list(names)
+    keep = np.sort(np.random.default_rng(seed).choice(len(names), max_queries, replace=False))
+    return [names[i] for i in keep]
 
 
 def default_matcher(device: str | torch.device | None = None) -> str:
@@ -403,25 +417,29 @@ def main_from_model(
     tau2: float = TAU2,
     min_score: float = MIN_SCORE,
     device: str | torch.device | None = None,
+    isolated: Collection[str] = (),
 ) -> Path:
     """Database-database labels from an hloc reference model (no Capture): every posed image
     is a training query against the model's other images, minus its neighbouring frames
-    (`neighbour_mask`, `exclude_frames`), matched on `device`; writes `output` in the layout
-    of `main`."""
+    (`neighbour_mask`, `exclude_frames`), and minus its whole sequence for the `isolated`
+    images where the model has several sequences; matched on `device`; writes `output` in the
+    layout of `main`."""
     matcher = matcher or default_matcher(device)
     global_descriptors = check_inputs(global_descriptors, features, output, num_candidates,
                                       max_queries, matcher, matches)
     positive("exclude_frames", exclude_frames, zero=True)
     names, cameras, poses = posed_model_images(reference_sfm)
-    queries = names
-    if max_queries is not None and max_queries < len(names):
-        keep = np.sort(np.random.default_rng(seed).choice(len(names), max_queries, replace=False))
-        queries = [names[i] for i in keep]
+    queries = model_queries(names, max_queries, seed)
+    if isolated and len(set(frame_ranks(names)[0])) < 2:
+        logger.info("One sequence in the model: the isolated queries keep the other frames "
+                    "of their recording (beyond %d) as candidates.", exclude_frames)
+        isolated = ()
     logger.info("Labelling %d model images x %d candidates (%d database images, neighbouring "
-                "frames within %d excluded).", len(queries), num_candidates, len(names),
-                exclude_frames)
+                "frames within %d excluded; %d queries against other sequences only).",
+                len(queries), num_candidates, len(names), exclude_frames, len(isolated))
     topk, similarity = candidates_by_name(queries, names, global_descriptors, num_candidates,
-                                          neighbour_mask(queries, names, exclude_frames))
+                                          neighbour_mask(queries, names, exclude_frames,
+                                                         set(isolated)))
     return label_pairs(queries, names, topk, similarity, cameras, poses, features, output,
                        matcher, matches, tau2, min_score, device)
 

@@ -12,8 +12,9 @@ Steps, each in its own folder of `--output` keyed by its conf and the content of
    query against its top candidates, its own neighbouring frames excluded; Sampson rule);
 3. a split by query into test (15 %, held out: a place, i.e. a contiguous block of the map
    along its main horizontal axis, with 5 % of the images on either side dropped, so that the
-   test queries' place was never a training query), then the rest at random into fit (85 %)
-   and select (15 %, model selection);
+   test queries' place was never a training query; a test query's candidates come from the
+   other sequences of the model only, as a real query's come from other recordings), then the
+   rest at random into fit (85 %) and select (15 %, model selection);
 4. `train.main` with the affinities the data supports: `positional-db` always, `radio` only
    if the side-info file has radio for the database, `heading` only if it has headings of
    images outside the model (a query compass; model images always have one, queries of an
@@ -156,18 +157,23 @@ def main(
         num_candidates = max(conf["K"], conf["K1"])
     label_conf = dict(num_candidates=num_candidates, matcher=matcher, seed=seed,
                       exclude_frames=exclude_frames, max_queries=max_queries,
-                      test_fraction=TEST_FRACTION, test_gap=TEST_GAP, test_split="place",
-                      select_fraction=SELECT_FRACTION)
+                      test_fraction=TEST_FRACTION, test_gap=TEST_GAP,
+                      test_split="place-other-sequences", select_fraction=SELECT_FRACTION)
     labels = steps.step("labels", "model", label_conf, model=model_id,
                         features=steps.file(features), descriptors=steps.file(global_descriptors),
                         matches=steps.file(matches))
     if not labels.done:
+        centres = {n: T[:3, 3] for n, T in poses.items()}
+        queries = ground_truth.model_queries(names, max_queries, seed)
+        held, _ = ground_truth.place_block(np.stack([centres[n] for n in queries]),
+                                           TEST_FRACTION, TEST_GAP, seed)
         ground_truth.main_from_model(reference_sfm, global_descriptors, features,
                                      labels / "labels.npz", num_candidates, max_queries, matcher,
-                                     matches, seed, exclude_frames)
+                                     matches, seed, exclude_frames,
+                                     isolated=[q for q, h in zip(queries, held) if h])
         ground_truth.split_labels(labels / "labels.npz", labels / "labels-rest.npz",
                                   labels / "labels-test.npz", TEST_FRACTION, seed,
-                                  centres={n: T[:3, 3] for n, T in poses.items()}, gap=TEST_GAP)
+                                  centres=centres, gap=TEST_GAP)
         ground_truth.split_labels(labels / "labels-rest.npz", labels / "labels-fit.npz",
                                   labels / "labels-select.npz",
                                   SELECT_FRACTION, seed)

@@ -82,6 +82,29 @@ def test_frame_ranks_and_mask():
     assert mask.tolist() == [[True, True, False] + [False] * 7,
                              [True, True, True] + [False] * 7,
                              [False, True, True] + [False] * 7]
+    isolated = ground_truth.neighbour_mask(names[:3], names, 1, isolated={names[0]})(
+        torch.arange(3), torch.arange(len(names)))
+    assert isolated[0].tolist() == [True, True, True] + [False] * 7  # frame 40 of seq1 too
+    assert isolated[1:].tolist() == mask[1:].tolist()
+
+
+def test_isolated_queries_see_only_other_sequences(labelled):
+    """The held-out queries of train_from_sfm: no candidate of their own recording (a real
+    query comes from another one); the other queries' labels stay as they were."""
+    _, export, glob, feats, _, _, model, out = labelled
+    isolated = set(model["query_names"][:6].tolist())
+    data = np.load(ground_truth.main_from_model(export / hloc_export.REFERENCE, glob, feats,
+                                                out / "isolated.npz", num_candidates=16,
+                                                matcher="mnn", isolated=isolated))
+    names = list(data["db_names"])
+    seq, _ = ground_truth.frame_ranks(names)
+    qi = np.array([names.index(q) for q in data["query_names"]])
+    same = seq[qi][:, None] == seq[data["topk"]]
+    rows = np.isin(data["query_names"], list(isolated))
+    assert rows.sum() == 6 and not same[rows].any()
+    assert same[~rows].any()
+    for key in ("topk", "labels"):
+        np.testing.assert_array_equal(data[key][~rows], model[key][~rows])
 
 
 def test_text_model_gives_the_same_labels(labelled):

@@ -82,6 +82,10 @@ def test_pairs_and_checkpoint(run):
     low, high = heldout["gain_ci95"]
     assert low <= heldout["gain"] <= high
     assert heldout["gain"] == pytest.approx(heldout["map10_gcsa"] - heldout["map10_none"])
+    # Without radio GCSA does not help the export's queries (60.0 % top 1 with and without);
+    # the held-out place, queried against the other recordings only, must not claim it does,
+    # so that every re-ranking with this checkpoint warns (`report_heldout`).
+    assert low <= 0.0, heldout
 
 
 def test_heldout_gain_is_logged_and_warned_about(caplog):
