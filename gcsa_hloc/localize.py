@@ -3,7 +3,8 @@
 (a) The map: `triangulation.triangulate` (known poses fixed); `python -m gcsa_hloc.localize
     triangulate` runs its command line.
 (b) `localize`: each query keypoint is linked to the 3D points of the db keypoints it matches
-    in its retrieved images, never twice to the same point; then
+    in its retrieved images, never twice to the same point (a db keypoint without a 3D point,
+    or beyond the 2D points a model holds for its image, links nothing); then
     `pycolmap.estimate_and_refine_absolute_pose` with RANSAC threshold = multiplier x keypoint
     uncertainty (LaMAR: 3.0 single image, 1.0 rig). Rig queries (HoloLens) go per camera, or
     with `rig=True` as one generalised absolute pose per rig frame. A failed query gets no
@@ -33,8 +34,8 @@ from .capture import Capture, Trajectories, camera_from_params, check_sessions, 
 from .errors import (FormatError, UnknownNameError, UserError, command, existing_dir,
                      existing_file, output_file, positive)
 from .geometry import invert_pose
-from .io import (pairs_to_retrieval, read_keypoints, read_matches_flat, read_pairs,
-                 text_lines, write_results)
+from .io import (keypoint_counts, pairs_to_retrieval, read_keypoints, read_matches_flat,
+                 read_pairs, text_lines, write_results)
 
 MULTIPLIER_SINGLE = 3.0  # LaMAR pnp_error_multiplier, single images
 MULTIPLIER_RIG = 1.0  # LaMAR pnp_error_multiplier, rigs
@@ -83,9 +84,12 @@ def read_queries_with_intrinsics(path: Path) -> list[Query]:
     return out
 
 
-def point3D_ids(image: pycolmap.Image) -> np.ndarray:
-    """3D point id (int64, -1 if none) of every 2D point of a model image."""
-    return np.array([p.point3D_id if p.has_point3D() else -1 for p in image.points2D], np.int64)
+def point3D_ids(image: pycolmap.Image, num_keypoints: int = 0) -> np.ndarray:
+    """3D point id (int64, -1 if none) of every 2D point of a model image, padded with -1 to
+    `num_keypoints`: a model may hold fewer 2D points than the features file has keypoints
+    (none at all for an image in no triangulated pair), and those keypoints have no 3D point."""
+    ids = np.array([p.point3D_id if p.has_point3D() else -1 for p in image.points2D], np.int64)
+    return np.pad(ids, (0, max(0, num_keypoints - len(ids))), constant_values=-1)
 
 
 def _pose_options(max_error: float, seed: int) -> tuple[pycolmap.AbsolutePoseEstimationOptions,
@@ -292,7 +296,9 @@ def localize(
         logger.warning("%d retrieved image(s) are not in the model and were dropped, e.g. %s.",
                        len(dropped), dropped[:3])
     keypoints = read_keypoints(features, qnames)
-    observed = {d: point3D_ids(model_images[d]) for d in sorted({d for _, d in pairs})}
+    map_names = sorted({d for _, d in pairs})
+    counts = keypoint_counts(features, map_names)
+    observed = {d: point3D_ids(model_images[d], counts[d]) for d in map_names}
     corr = _correspondences(reconstruction, observed, qnames, keypoints, pairs, matches)
     dindex = {d: i for i, d in enumerate(observed)}
     retrieved: dict[str, list[int]] = defaultdict(list)

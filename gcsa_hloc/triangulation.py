@@ -1,6 +1,9 @@
 """Triangulate a map with known poses (pycolmap 4.x), hloc's `triangulation` step.
 
-A COLMAP database holds the keypoints (+0.5, COLMAP's pixel convention) and, per map-map pair,
+A COLMAP database holds the keypoints (+0.5, COLMAP's pixel convention) of every reference
+image with features, in a pair or not (as hloc imports them: a map image that no pair reaches
+keeps its keypoints as 2D points without 3D points, which query matches index), and, per
+map-map pair,
 the matches and a two-view geometry with config CALIBRATED whose inliers are the matches with
 a Sampson error (`geometry.sampson_errors_of_matches`) under `max_error` x keypoint
 uncertainty for the known poses (hloc's UNDEFINED config gives 0 points on pycolmap 4.2.1);
@@ -25,8 +28,8 @@ from .capture import Capture, ImageRecord, check_sessions, new_camera
 from .errors import (UnknownNameError, UserError, command, existing_dir, existing_file,
                      output_dir, positive)
 from .geometry import invert_pose, sampson_errors_of_matches
-from .io import (atomic_path, read_keypoints, read_matches_flat, read_model, read_pairs,
-                 unique_pairs)
+from .io import (atomic_path, list_h5_names, read_keypoints, read_matches_flat, read_model,
+                 read_pairs, unique_pairs)
 
 
 def reconstruction_from_images(records: Sequence[ImageRecord]) -> pycolmap.Reconstruction:
@@ -159,7 +162,10 @@ def triangulate(
                                f"model, e.g. {unknown[:3]}")
     pair_list = [p for p in pair_list if p[0] != p[1]]
     names = sorted({n for p in pair_list for n in p})
-    keypoints = read_keypoints(features, names)
+    # Every reference image with features gets its keypoints, in a pair or not: the model's
+    # 2D points are then the features' keypoints, which query matches index (hloc's layout).
+    described = sorted(set(images) & set(list_h5_names(features)) | set(names))
+    keypoints = read_keypoints(features, described)
     cameras = {n: rec.cameras[images[n].camera_id] for n in names}
     cam_to_world = {n: invert_pose(np.vstack([images[n].cam_from_world().matrix(), [0, 0, 0, 1]]))
                     for n in names}

@@ -10,7 +10,7 @@ from gcsa_hloc.triangulation import reconstruction_from_images
 from gcsa_hloc.geometry import invert_pose, pose_matrix, rotation_error_deg
 from gcsa_hloc.ground_truth import MIN_SCORE, score_pairs
 from gcsa_hloc.errors import FormatError
-from gcsa_hloc.io import names_to_pair, write_pairs
+from gcsa_hloc.io import names_to_pair, read_matches, write_pairs
 
 from helpers import CAMERA, look_at, shared_features, write_projected_keypoints  # noqa: E402
 
@@ -252,6 +252,49 @@ def test_held_out_map_images_localize(room):
         rot, dist = pose_errors(res[held]["cam_to_world"], room["records"][held].cam_to_world)
         errors[held[-16:]] = (res[held]["num_inliers"], round(rot, 3), round(dist, 4))
         assert rot < 1.0 and dist < 0.1, errors
+
+
+def without_points2D(rec: pycolmap.Reconstruction, name: str, folder) -> pycolmap.Reconstruction:
+    """A copy of `rec` in which image `name` has no 2D point at all, as a model written by a
+    triangulation that only imported the keypoints of paired images holds it (text round trip,
+    that image's point line emptied)."""
+    folder.mkdir()
+    rec.write_text(folder)
+    lines = (folder / "images.txt").read_text().splitlines()
+    row = next(i for i, line in enumerate(lines)
+               if not line.startswith("#") and line.split()[-1:] == [name])
+    lines[row + 1] = ""
+    (folder / "images.txt").write_text("\n".join(lines) + "\n")
+    return pycolmap.Reconstruction(folder)
+
+
+def test_a_map_image_in_no_map_pair(room, tmp_path):
+    """The frustum filter can leave a map image in no map pair. Triangulation still gives it
+    every keypoint of the features file as a 2D point (none with a 3D point), and a query
+    that retrieves it is localized from the other images, also where a model holds no 2D
+    point at all for it: matches to keypoints without a 3D point contribute nothing."""
+    phones = [n for n in room["names"] if "/ios_" in n]
+    held = triangulable(room, phones)[0]
+    rest = [n for n in room["names"] if n != held]
+    matched = {n: len(read_matches(room["matches"], held, n)[0]) for n in rest}
+    alone = min((n for n in rest if matched[n]), key=matched.get)  # matched, least needed
+    pairs = tmp_path / "pairs-map.txt"
+    write_pairs(pairs, [p for p in room["pairs"] if held not in p and alone not in p])
+    ref = reconstruction_from_images([room["records"][n] for n in rest])
+    rec = triangulation.triangulate(tmp_path / "sfm", ref, room["cap"].sessions_dir, pairs,
+                                    room["feats"], room["matches"])
+    image = rec.find_image_with_name(alone)
+    with h5py.File(room["feats"], "r") as fd:
+        assert image.num_points2D() == len(fd[alone]["keypoints"]) > 0
+    assert image.num_points3D == 0
+    bare = without_points2D(rec, alone, tmp_path / "bare")
+    assert bare.find_image_with_name(alone).num_points2D() == 0
+    query = [localize.Query(held, room["records"][held].camera)]
+    for model in (rec, bare):
+        res = localize.localize(model, query, {held: [alone, *(n for n in rest if n != alone)]},
+                                room["feats"], room["matches"])
+        rot, dist = pose_errors(res[held]["cam_to_world"], room["records"][held].cam_to_world)
+        assert rot < 1.0 and dist < 0.1, (rot, dist)
 
 
 def test_results_file_roundtrip_and_bad_line(tmp_path):

@@ -144,6 +144,12 @@ def read_keypoints(path: Path, names: Iterable[str]) -> dict[str, tuple[np.ndarr
     return out
 
 
+def keypoint_counts(path: Path, names: Iterable[str]) -> dict[str, int]:
+    """{name: number of keypoints} from the shapes of the `keypoints` datasets (none read)."""
+    with opened_h5(path) as fd:
+        return {n: int(image_group(fd, n, ("keypoints",))["keypoints"].shape[0]) for n in names}
+
+
 def read_features(path: Path, name: str, hfile: h5py.File | None = None) -> dict[str, np.ndarray]:
     """All datasets of image `name` (descriptors (D, N)), checked with `check_features`."""
     with opened_h5(path if hfile is None else hfile) as fd:
