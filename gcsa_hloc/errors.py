@@ -8,6 +8,7 @@ FileNotFoundError, KeyError), so library code that catches those keeps working.
 """
 from __future__ import annotations
 
+import argparse
 import contextlib
 import errno
 import functools
@@ -108,10 +109,24 @@ def is_number(value: Any, integer: bool = False) -> bool:
     return isinstance(value, kinds) and not isinstance(value, bool) and math.isfinite(value)
 
 
+def finite_float(text: str) -> float:
+    """The argparse type of every float flag: a finite number (argparse then names the flag)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return value
+
+
 def positive(flag: str, value: float | int | None, zero: bool = False) -> None:
-    """Refuse a count or size that is not > 0 (>= 0 with `zero`); None passes (not given)."""
+    """Refuse a count or size that is not > 0 (>= 0 with `zero`), NaN or inf; None passes
+    (not given)."""
     if value is None:
         return
+    if not math.isfinite(value):
+        raise UserError(f"{flag} must be a finite number, not {value}.")
     if value < 0 or (value == 0 and not zero):
         raise UserError(f"{flag} must be {'>= 0' if zero else '> 0'}, not {value}.")
 

@@ -32,7 +32,7 @@ from tqdm import tqdm
 from . import logger, triangulation
 from .capture import Capture, Trajectories, camera_from_params, check_sessions, write_trajectories
 from .errors import (FormatError, UnknownNameError, UserError, command, existing_dir,
-                     existing_file, output_file, positive)
+                     existing_file, finite_float, output_file, positive)
 from .geometry import invert_pose
 from .io import (keypoint_counts, pairs_to_retrieval, read_keypoints, read_matches_flat,
                  read_pairs, text_lines, write_results)
@@ -456,7 +456,7 @@ def parser() -> argparse.ArgumentParser:
     loc.add_argument("--matches", type=Path, required=True)
     loc.add_argument("--results", type=Path, required=True)
     loc.add_argument("--lamar_output", type=Path)
-    loc.add_argument("--ransac_multiplier", type=float)
+    loc.add_argument("--ransac_multiplier", type=finite_float)
     loc.add_argument("--rig", action="store_true", help="generalised absolute pose per rig")
     loc.add_argument("--covisibility_clustering", action="store_true",
                      help="localize each covisibility cluster of the retrieved images on its "

@@ -366,6 +366,11 @@ def load_checkpoint(
         raise FormatError(
             f"Checkpoint {path} does not fit its own constructor args: {_first_line(err)}"
         ) from err
+    broken = [k for k, v in ckpt["model"].items()
+              if torch.is_tensor(v) and v.is_floating_point() and not torch.isfinite(v).all()]
+    if broken:  # NaN scores would order the pairs arbitrarily
+        raise FormatError(f"Checkpoint {path} has NaN or inf weights in {len(broken)} "
+                          f"tensor(s), e.g. '{broken[0]}'.")
     ckpt.setdefault("affinity", [])
     if isinstance(map_location, (str, torch.device)):
         model = model.to(map_location)

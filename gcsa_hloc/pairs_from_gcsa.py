@@ -27,8 +27,8 @@ from tqdm import tqdm
 from . import logger
 from .backends import resolve_device
 from .errors import (
-    UnknownNameError, UserError, command, existing_dir, existing_file, is_number, output_file,
-    positive,
+    UnknownNameError, UserError, command, existing_dir, existing_file, finite_float, is_number,
+    output_file, positive,
 )
 from .io import (atomic_paths, list_h5_names, read_global_descriptors, read_model_image_names,
                  write_pairs)
@@ -307,7 +307,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--scores", type=Path, help="also write `query db score` lines here")
     parser.add_argument("--batch_size", type=int, default=DEFAULT_CONF["batch_size"])
     parser.add_argument("--frustum_filter", action="store_true")
-    parser.add_argument("--frustum_max_depth", type=float, default=DEFAULT_CONF["frustum_max_depth"])
+    parser.add_argument("--frustum_max_depth", type=finite_float, default=DEFAULT_CONF["frustum_max_depth"])
     parser.add_argument("--frustum_after_topk", action="store_true",
                         help="filter the top num_matched (GCSA paper) instead of filtering first (LaMAR)")
     parser.add_argument("--exclude_same_subsession", action="store_true")

@@ -34,7 +34,8 @@ from torch import Tensor
 from . import logger
 from .capture import Capture, ImageRecord, RadioMeasurements
 from .errors import (
-    FormatError, UnknownNameError, UserError, command, existing_dir, output_file, positive,
+    FormatError, UnknownNameError, UserError, command, existing_dir, finite_float, output_file,
+    positive,
 )
 from .geometry import camera_heading, invert_pose
 from .io import opened_h5, read_model, write_h5
@@ -300,7 +301,7 @@ def main(
 def _dataset(group: h5py.Group, path: Path, name: str, key: str, shape: tuple[int, ...]
              ) -> np.ndarray | None:
     """Dataset `key` of the group of image `name` (None if absent); FormatError naming the
-    file and the image if it is not a dataset of `shape`."""
+    file and the image if it is not a dataset of `shape` of finite numbers."""
     item = group.get(key)
     if item is None:
         return None
@@ -308,6 +309,9 @@ def _dataset(group: h5py.Group, path: Path, name: str, key: str, shape: tuple[in
     if value is None or np.shape(value) != shape:
         raise FormatError(f"{path}: '{key}' of image {name} must be a dataset of shape {shape}, "
                           f"got {np.shape(value) if value is not None else 'a group'}.")
+    if np.asarray(value).dtype.kind not in "iuf" or not np.isfinite(value).all():
+        raise FormatError(f"{path}: '{key}' of image {name} must be finite numbers, got "
+                          f"{np.asarray(value).tolist()} (leave out what is not known).")
     return value
 
 
@@ -389,7 +393,7 @@ def cli(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--output", type=Path, required=True)
     parser.add_argument("--sessions", nargs="+", help="session ids (default: all)")
     parser.add_argument("--db_model", type=Path, help="COLMAP model with database poses")
-    parser.add_argument("--window_s", type=float, default=10.0)
+    parser.add_argument("--window_s", type=finite_float, default=10.0)
     parser.add_argument("--query_poses", choices=QUERY_POSES, default="none")
     parser.add_argument("--shuffle_query_radio", type=int, metavar="SEED",
                         help="negative control: permute the query images' radio among them")

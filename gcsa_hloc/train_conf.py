@@ -16,7 +16,7 @@ from typing import Any
 
 from .affinity import AFFINITIES, check_names
 from .affinity import check_conf as check_affinity_conf
-from .errors import UserError, about, positive
+from .errors import UserError, about, finite_float, positive
 
 _PAPER = dict(
     affinities=["positional-db", "radio"],
@@ -232,8 +232,10 @@ def add_conf_arguments(parser: argparse.ArgumentParser) -> None:
                         help='JSON overrides of affinity.DEFAULT_CONF, e.g. \'{"radius": 50}\'')
     for key, value in CONFS["lamar"].items():
         if key not in ("affinities", "affinity_conf"):
-            parser.add_argument(f"--{key}", type=lambda t, v=value: _parse_value(t, v),
-                                default=None, help=f"conf entry (lamar: {value})")
+            kind = finite_float if isinstance(value, float) else (
+                lambda t, v=value: _parse_value(t, v))
+            parser.add_argument(f"--{key}", type=kind, default=None,
+                                help=f"conf entry (lamar: {value})")
 
 
 def conf_from_args(args: argparse.Namespace) -> dict[str, Any]:

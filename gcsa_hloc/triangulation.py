@@ -26,7 +26,7 @@ import pycolmap
 from . import logger
 from .capture import Capture, ImageRecord, check_sessions, new_camera
 from .errors import (UnknownNameError, UserError, command, existing_dir, existing_file,
-                     output_dir, positive)
+                     finite_float, output_dir, positive)
 from .geometry import invert_pose, sampson_errors_of_matches
 from .io import (atomic_path, list_h5_names, read_keypoints, read_matches_flat, read_model,
                  read_pairs, unique_pairs)
@@ -200,7 +200,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--pairs", type=Path, required=True)
     parser.add_argument("--features", type=Path, required=True)
     parser.add_argument("--matches", type=Path, required=True)
-    parser.add_argument("--max_error", type=float, default=4.0)
+    parser.add_argument("--max_error", type=finite_float, default=4.0)
     return parser
 
 

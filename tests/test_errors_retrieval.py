@@ -55,6 +55,24 @@ def side_subset(t, g) -> Path:
     return path
 
 
+def side_with_nan_pose(t, g) -> Path:
+    """A copy of the side-info file with one NaN in the pose of the first map image."""
+    path = t / "side-nan.h5"
+    shutil.copy(g.side_info, path)
+    with h5py.File(path, "a") as fd:
+        fd[f"{map_names(g)[0]}/cam_to_world"][0, 3] = np.nan
+    return path
+
+
+def checkpoint_with_a_nan_weight(t, g) -> Path:
+    """A copy of the GCSA checkpoint with one weight set to NaN."""
+    ckpt = torch.load(g.checkpoint, map_location="cpu", weights_only=False)
+    key = next(k for k, v in ckpt["model"].items() if v.is_floating_point())
+    ckpt["model"][key].view(-1)[0] = float("nan")
+    torch.save(ckpt, t / "nan.pt")
+    return t / "nan.pt"
+
+
 def image_list(t, names) -> Path:
     path = t / "list.txt"
     path.write_text("".join(f"{n}\n" for n in names))
@@ -128,6 +146,8 @@ CASES = [
          lambda g, t: [t / "bad-garbage"]),
     Case("side-lacks-images", PAIRS, lambda g, t: pairs(g, t, side_info=side_subset(t, g)),
          lambda g, t: [t / "side-one.h5", "lacks"]),
+    Case("side-nan-pose", PAIRS, lambda g, t: pairs(g, t, side_info=side_with_nan_pose(t, g)),
+         lambda g, t: [t / "side-nan.h5", map_names(g)[0], "cam_to_world", "finite"]),
     # checkpoints
     Case("ckpt-missing", PAIRS, lambda g, t: pairs(g, t, checkpoint=t / "nope.pt"),
          lambda g, t: ["--checkpoint", t / "nope.pt"]),
@@ -136,6 +156,9 @@ CASES = [
     Case("ckpt-truncated", PAIRS,
          lambda g, t: pairs(g, t, checkpoint=bad_file(t, "truncated", g.checkpoint)),
          lambda g, t: [t / "bad-truncated.pt", "not a torch checkpoint"]),
+    Case("ckpt-nan-weight", PAIRS,
+         lambda g, t: pairs(g, t, checkpoint=checkpoint_with_a_nan_weight(t, g)),
+         lambda g, t: [t / "nan.pt", "NaN or inf weights"]),
     Case("ckpt-gcsa-for-csa", PAIRS, lambda g, t: pairs(g, t, reranker="csa"),
          lambda g, t: [g.checkpoint, "--reranker gcsa"]),
     # names and counts

@@ -22,7 +22,8 @@ from gcsa_hloc import logger
 from gcsa_hloc.capture import (RadioMeasurements, Rigs, Sensor, Trajectories, write_bt,
                                write_images, write_queries, write_rigs, write_rows,
                                write_sensors, write_subsessions, write_trajectories, write_wifi)
-from gcsa_hloc.errors import FormatError, UserError, command, output_dir, positive
+from gcsa_hloc.errors import (FormatError, UserError, command, finite_float, output_dir,
+                              positive)
 from gcsa_hloc.io import atomic_path, text_lines
 
 from .layout import Building, build
@@ -324,7 +325,8 @@ def cli(argv: list[str] | None = None) -> Path:
                         help="replace an existing synthetic scene (never another folder)")
     parser.add_argument("--num_workers", type=int, default=None, help="render processes")
     for k, v in DEFAULT_PARAMS.items():
-        parser.add_argument(f"--{k}", type=type(v), default=None, help=f"(default preset: {v})")
+        parser.add_argument(f"--{k}", type=finite_float if isinstance(v, float) else type(v),
+                            default=None, help=f"(default preset: {v})")
     args = parser.parse_args(argv)
     overrides = {k: getattr(args, k) for k in DEFAULT_PARAMS if getattr(args, k) is not None}
     return generate(args.output, args.preset, args.seed, overwrite=args.overwrite,
