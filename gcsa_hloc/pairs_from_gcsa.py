@@ -34,7 +34,7 @@ from .io import (atomic_paths, list_h5_names, read_global_descriptors, read_mode
                  write_pairs)
 from .rerank import RERANKERS, Reranker, get_reranker
 from .retrieval import (
-    check_descriptors, combine_masks, drop_pairs, frustum_mask, parse_names, pose_frustums,
+    combine_masks, drop_pairs, frustum_mask, parse_names, pose_frustums,
     self_match_index, subsession_mask, topk_similar,
 )
 from .side_info import SideInfo, load_side_info
@@ -223,8 +223,6 @@ def main(
     num = num_matched if model.keeps_order else min(max(num_candidates, num_matched), len(db_names))
     _, db_desc = read_global_descriptors(db_paths, db_names, listed=listed)
     _, q_desc = read_global_descriptors(descriptors, query_names, listed=listed)
-    check_descriptors(db_names, db_desc, "database")
-    check_descriptors(query_names, q_desc, "query")
     if len(query_names) and q_desc.shape[1] != db_desc.shape[1]:
         raise UserError(
             f"Query descriptors in {descriptors} are {q_desc.shape[1]}-D, database descriptors "

@@ -12,11 +12,10 @@ import collections.abc
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
-import numpy as np
 import torch
 from torch import Tensor
 
-from .errors import FormatError, MissingInputError, UnknownNameError, UserError
+from .errors import MissingInputError, UnknownNameError, UserError
 from .geometry import frustum_vertices, frustums_intersect
 from .io import read_image_list
 
@@ -242,14 +241,3 @@ def parse_names(
     if isinstance(names, collections.abc.Iterable):
         return list(names)
     raise UserError(f"Unknown type of image list: {type(names).__name__}.")
-
-
-def check_descriptors(names: Sequence[str], desc: np.ndarray, what: str) -> None:
-    """FormatError naming the first image whose descriptor holds NaN or Inf."""
-    bad = ~np.isfinite(desc).all(1) if desc.size else np.zeros(len(names), bool)
-    if bad.any():
-        i = int(np.argmax(bad))
-        raise FormatError(
-            f"The {what} descriptor of image {names[i]} is not finite (NaN or Inf); "
-            f"{int(bad.sum())} image(s) affected."
-        )

@@ -507,6 +507,9 @@ def descriptor_conf_arg(text: str | None) -> dict | None:
 def cli(argv: Sequence[str] | None = None) -> Path:
     """Entry point of `python -m gcsa_hloc.train`."""
     args = parse_args(argv)
+    if args.method == "csa" and args.affinities:
+        raise UserError(f"--affinities {' '.join(args.affinities)}: CSA uses no side "
+                        "information; train --method gcsa for affinities.")
     return main(conf_from_args(args), args.train, args.val, args.global_descriptors,
                 args.output, args.side_info, args.method, descriptor_conf_arg(args.descriptor_conf),
                 args.stage1_checkpoint, args.device, args.overwrite, args.resume)

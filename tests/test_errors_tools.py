@@ -118,6 +118,9 @@ CASES = [
          lambda g, t: ["--output", bad_file(t, "text"), "--preset", "tiny"],
          lambda g, t: ["--output", t / "bad-text"]),
     # training: labels, descriptors, side info, counts, conf, output, resume
+    Case("train-csa-with-affinities", TRAIN,
+         lambda g, t: training(g, t, "--method", "csa", "--affinities", "radio"),
+         lambda g, t: ["--affinities radio", "CSA"]),
     Case("train-labels-missing", TRAIN, lambda g, t: training(g, t, "--train", t / "nope.npz"),
          lambda g, t: ["--train", t / "nope.npz"]),
     Case("train-labels-garbage", TRAIN,

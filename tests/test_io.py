@@ -33,6 +33,22 @@ def test_global_descriptors_later_file_wins_and_missing_name(tmp_path):
         io.read_global_descriptors([a], ["x", "z"])
 
 
+def test_global_descriptors_must_be_finite_numbers(tmp_path):
+    """A NaN or inf descriptor, or one stored as strings, is refused naming image and file
+    (it used to pass, or to end in a low-level traceback)."""
+    desc = np.ones((3, 4), np.float32)
+    io.write_global_descriptors(tmp_path / "ok.h5", ["a", "b", "c"], desc)
+    assert io.read_global_descriptors(tmp_path / "ok.h5")[1].shape == (3, 4)
+    desc[1, 2] = np.inf
+    io.write_global_descriptors(tmp_path / "inf.h5", ["a", "b", "c"], desc)
+    with pytest.raises(FormatError, match=r"image b in .*inf\.h5 is not finite"):
+        io.read_global_descriptors(tmp_path / "inf.h5")
+    with h5py.File(tmp_path / "text.h5", "w") as fd:
+        fd["a/global_descriptor"] = np.array(["0.1", "0.2"], dtype=h5py.string_dtype())
+    with pytest.raises(FormatError, match=r"image a in .*text\.h5 must be numbers"):
+        io.read_global_descriptors(tmp_path / "text.h5")
+
+
 def test_atomic_path_leaves_nothing_on_failure(tmp_path):
     out = tmp_path / "out.txt"
     with pytest.raises(RuntimeError):

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from gcsa_hloc.retrieval import (
-    check_descriptors, combine_masks, drop_pairs, name_mask, parse_names, self_match_index, subsession_mask,
+    combine_masks, drop_pairs, name_mask, parse_names, self_match_index, subsession_mask,
     topk_similar,
 )
 
@@ -118,14 +118,6 @@ def test_drop_pairs_keeps_the_order_of_the_others():
         [[(int(q), int(m)) in drop for m in mi] for q in qi]), chunk_size=1)
     assert i.tolist() == [[4, 7, -1, -1], [3, 0, -1, -1]]
     assert s[0, :2].tolist() == pytest.approx([0.9, 0.7]) and (s[:, 2:] == -torch.inf).all()
-
-
-def test_check_descriptors_names_the_image():
-    desc = np.ones((3, 4), np.float32)
-    check_descriptors(["a", "b", "c"], desc, "query")
-    desc[1, 2] = np.inf
-    with pytest.raises(ValueError, match="image b"):
-        check_descriptors(["a", "b", "c"], desc, "query")
 
 
 def test_bounded_memory_shapes():

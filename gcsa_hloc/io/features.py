@@ -62,6 +62,9 @@ def read_global_descriptors(
         other_shapes = set()
         for i, n in enumerate(names):
             dset = dataset(n)
+            if dset.get_type().get_class() not in (h5py.h5t.FLOAT, h5py.h5t.INTEGER):
+                raise FormatError(f"Global descriptor of image {n} in {name2file[n]} must be "
+                                  f"numbers, got {dset.dtype}.")
             if dset.shape != shape:
                 other_shapes.add(dset.shape)
             elif not other_shapes and len(shape) == 1:
@@ -71,6 +74,11 @@ def read_global_descriptors(
             f"Global descriptors in {', '.join(map(str, paths))} must all be 1-D of one size, "
             f"found shapes {sorted(other_shapes | {shape})}."
         )
+    bad = ~np.isfinite(desc).all(1)
+    if bad.any():
+        n = names[int(np.argmax(bad))]
+        raise FormatError(f"The global descriptor of image {n} in {name2file[n]} is not finite "
+                          f"(NaN or Inf); {int(bad.sum())} image(s) affected.")
     return list(names), desc
 
 
