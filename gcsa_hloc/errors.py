@@ -120,13 +120,20 @@ def finite_float(text: str) -> float:
     return value
 
 
-def positive(flag: str, value: float | int | None, zero: bool = False) -> None:
-    """Refuse a count or size that is not > 0 (>= 0 with `zero`), NaN or inf; None passes
-    (not given)."""
+MAX_COUNT = 2**31 - 1  # no count of images, candidates, pairs or keypoints comes near it
+
+
+def positive(flag: str, value: float | int | None, zero: bool = False,
+             at_most: float | None = None) -> None:
+    """Refuse a count or size that is not > 0 (>= 0 with `zero`), NaN or inf, or above
+    `at_most` (e.g. `MAX_COUNT`: an absurd size, refused before any work); None passes (not
+    given)."""
     if value is None:
         return
     if not math.isfinite(value):
         raise UserError(f"{flag} must be a finite number, not {value}.")
+    if at_most is not None and value > at_most:
+        raise UserError(f"{flag} must be at most {at_most}, not {value}.")
     if value < 0 or (value == 0 and not zero):
         raise UserError(f"{flag} must be {'>= 0' if zero else '> 0'}, not {value}.")
 

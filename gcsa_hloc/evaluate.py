@@ -203,10 +203,11 @@ def lamar_pose_errors(
 
 def ranked_relevance(retrieval: Mapping[str, Sequence[str]], labels: Mapping[str, np.ndarray],
                      num: int) -> tuple[np.ndarray, np.ndarray]:
-    """Relevance (Q, num) of each labelled query's ranked list (`{query: [db, ...]}`, e.g. a
-    pairs file) by its labels, and the labels' num_pos; unlabelled candidates count as not
-    relevant."""
+    """Relevance (Q, min(num, database size)) of each labelled query's ranked list
+    (`{query: [db, ...]}`, e.g. a pairs file) by its labels, and the labels' num_pos;
+    unlabelled candidates count as not relevant."""
     db_index = {n: i for i, n in enumerate(labels["db_names"])}
+    num = min(num, len(db_index))  # no list is longer than the database
     rel = np.zeros((len(labels["query_names"]), num), bool)
     for qi, q in enumerate(labels["query_names"]):
         known = dict(zip(labels["topk"][qi].tolist(), labels["labels"][qi].tolist()))

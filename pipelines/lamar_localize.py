@@ -53,8 +53,9 @@ from gcsa_hloc.backends import resolve_device
 from gcsa_hloc.capture import Capture, ImageRecord, read_trajectories
 from gcsa_hloc.evaluate import (POSE_THRESHOLDS, expanded_frames, lamar_pose_errors, pose_errors,
                                 pose_successes, ranked_relevance, retrieval_per_query)
-from gcsa_hloc.errors import (FormatError, UnknownNameError, UserError, about, command,
-                              existing_dir, existing_file, output_dir, output_file, positive)
+from gcsa_hloc.errors import (MAX_COUNT, FormatError, UnknownNameError, UserError, about,
+                              command, existing_dir, existing_file, output_dir, output_file,
+                              positive)
 from gcsa_hloc.intervals import mean_interval, paired_differences
 from gcsa_hloc.io import (pairs_to_retrieval, read_pairs, read_results, write_results,
                           write_top_pairs)
@@ -533,9 +534,9 @@ def check_args(args: argparse.Namespace) -> None:
     """Refuse bad flags before any work: counts, conf and re-ranker names, paths, checkpoints."""
     for flag in ("num_candidates", "num_pairs_map", "num_label_candidates", "max_train_queries",
                  "max_keypoints"):
-        positive(f"--{flag}", getattr(args, flag))
+        positive(f"--{flag}", getattr(args, flag), at_most=MAX_COUNT)
     for k in args.num_loc:
-        positive("--num_loc", k)
+        positive("--num_loc", k, at_most=MAX_COUNT)
     positive("--seed", args.seed, zero=True)
     positive("--train_seed", args.train_seed, zero=True)
     resolve_rerankers(args.reranker)

@@ -225,3 +225,17 @@ def test_cli_compares_registered_rerankers(tmp_path, capsys):
     with pytest.raises(ValueError, match="candidates"):
         evaluate.main([tmp_path / "gt.npz"], [tmp_path / "desc.h5"], tmp_path / "r2.json",
                       rerankers=[], checkpoints={"big": tmp_path / "big.pt"}, device="cpu")
+
+
+def test_ranked_relevance_is_as_wide_as_the_database_at_most():
+    """A count far beyond the database (`--num_candidates 10**20` used to allocate (Q, 10**20))
+    gives the same relevance as the database size."""
+    from gcsa_hloc.evaluate import ranked_relevance
+
+    labels = {"query_names": np.array(["q0", "q1"]), "db_names": np.array(["a", "b", "c"]),
+              "topk": np.array([[0, 1], [2, 1]]), "labels": np.array([[False, True], [True, False]]),
+              "num_pos": np.array([1, 1])}
+    retrieval = {"q0": ["b", "a", "c"], "q1": ["c"]}
+    rel, num_pos = ranked_relevance(retrieval, labels, 10**20)
+    assert rel.tolist() == [[True, False, False], [True, False, False]]
+    assert rel.tolist() == ranked_relevance(retrieval, labels, 3)[0].tolist()
