@@ -410,7 +410,7 @@ def localize_queries(run: Run, ranking: Step, k: int, feats: Step, matches: Step
     clustering = run.args.covisibility_clustering
     step = run.steps.step("localization", f"{ranking.label}-top{k}",
                           {"k": k, "rig": rig, "seed": run.args.seed,
-                           "covisibility_clustering": clustering},
+                           "covisibility_clustering": clustering, "poses": "poses_<session>"},
                           pairs=ranking, matches=matches, sfm=sfm, features=feats,
                           queries=run.sessions(list(run.queries)))
     if not step.done:
@@ -421,7 +421,7 @@ def localize_queries(run: Run, ranking: Step, k: int, feats: Step, matches: Step
                                     covisibility_clustering=clustering != "off",
                                     cluster_by_rank=clustering == "rank")
             write_results(step / "results.txt", res)
-            localize.write_session_poses(step / f"poses_{run.scene.name}", res, loc_queries)
+            localize.write_session_poses(step / "poses", res, loc_queries)  # keyed names
     return step.finish()
 
 
@@ -437,7 +437,7 @@ def pose_errors_of(run: Run, step: Step, sid: str
         frames = [(sid, r.timestamp, r.key_id) for r in records]
         return (*pose_errors(read_results(step / "results.txt"), gt), np.array(frames, str))
     session = run.capture.session(sid)
-    poses = read_trajectories(step / f"poses_{run.scene.name}_{sid}.txt")
+    poses = read_trajectories(step / f"poses_{sid}.txt")
     estimates = {key: poses[key] for key in poses.keys()}
     gt = session.query_ground_truth()
     frames = [(sid, ts, device) for ts, device in expanded_frames(gt, session.rigs)]

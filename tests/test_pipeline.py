@@ -88,7 +88,7 @@ def test_json_schema(run):
     for step in on_disk["steps"].values():
         assert json.loads((out / step / "configuration.json").read_text())["key"] in step
     poses = out / on_disk["rerankers"]["gcsa"]["poses"]["top1"]
-    assert (poses / f"poses_{scene.name}_query_val_hololens.txt").exists()
+    assert (poses / "poses_query_val_hololens.txt").exists()
 
 
 def test_pose_recall_counted_as_lamar_counts_it(run):
@@ -264,6 +264,18 @@ def test_another_scene_in_a_folder_of_the_same_name_shares_nothing(run, tmp_path
     fresh = lamar_localize.main([*cmd, "--outputs", str(tmp_path / "fresh")])
     assert shared == fresh
     assert not set(shared["steps"].values()) & set(first["steps"].values())
+
+
+def test_a_renamed_copy_of_the_scene_reuses_the_outputs(run, tmp_path):
+    """A copy of the scene under another folder name, run into the outputs of the original:
+    every step is found by content, and no file of a step is named after the scene folder."""
+    scene, out, first = run
+    copy = tmp_path / "RENAMED"
+    shutil.copytree(scene, copy)
+    again = lamar_localize.main(["--scene_dir", str(copy), "--outputs", str(out), "--reranker",
+                                 "none", "--no_pictures", *ARGS])
+    assert again["rerankers"]["none"]["localization"] == first["rerankers"]["none"]["localization"]
+    assert not [p for p in out.rglob(f"*{scene.name}*") if "results" not in p.parts]
 
 
 def test_one_query_session_after_a_full_run_gets_its_own_labels(run):
