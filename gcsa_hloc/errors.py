@@ -177,10 +177,13 @@ def output_file(flag: str, path: Path | str | None, inputs: Sequence[Path | str 
         if other is not None and Path(other).exists() and path.exists() \
                 and Path(other).resolve() == path.resolve():
             raise UserError(f"{flag}: {path} is also an input; writing it would replace it.")
+    _outside_input_folders(flag, path, inputs)
 
 
-def output_dir(flag: str, path: Path | str | None) -> None:
-    """Refuse an output folder path that is an existing file (or lies under one)."""
+def output_dir(flag: str, path: Path | str | None, inputs: Sequence[Path | str | None] = ()
+               ) -> None:
+    """Refuse an output folder path that is an existing file (or lies under one), or that is
+    or lies inside one of the input folders of `inputs`."""
     if path is None:
         return
     path = Path(path)
@@ -189,3 +192,16 @@ def output_dir(flag: str, path: Path | str | None) -> None:
             if not p.is_dir():
                 raise UserError(f"{flag}: {p} is a file, not a folder.")
             break
+    _outside_input_folders(flag, path, inputs)
+
+
+def _outside_input_folders(flag: str, path: Path, inputs: Sequence[Path | str | None]) -> None:
+    """Refuse an output that is, or lies inside, an input folder (a scene, a model): writing
+    there would change an input."""
+    target = path.resolve()
+    for other in inputs:
+        if other is not None and Path(other).is_dir():
+            folder = Path(other).resolve()
+            if target == folder or folder in target.parents:
+                raise UserError(f"{flag}: {path} lies inside the input folder {other}; "
+                                "write it elsewhere.")

@@ -489,7 +489,8 @@ def cli(argv: Sequence[str] | None = None) -> Path:
         existing_file("--global_descriptors", path)
     existing_file("--features", args.features)
     inputs = [args.features, *args.global_descriptors]
-    output_file("--output", args.output, inputs + [args.matches])
+    output_file("--output", args.output,
+                inputs + [args.matches, args.scene, args.reference_sfm])
     check_h5_output("--matches", args.matches, inputs + [args.output])
     if args.scene is not None:
         capture = Capture(args.scene)

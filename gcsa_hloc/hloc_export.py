@@ -48,7 +48,7 @@ def check_output(flag: str, output: Path, scene: Path) -> None:
     """Refuse an output that is a file, holds the scene, or is a non-empty folder other than an
     export (the export replaces its folder as a whole)."""
     output = Path(output)
-    output_dir(flag, output)
+    output_dir(flag, output, [scene])
     if output.resolve() in (Path(scene).resolve(), *Path(scene).resolve().parents):
         raise UserError(f"{flag}: {output} holds the scene {scene}; writing it would replace it.")
     if output.is_dir() and any(output.iterdir()) and not (output / REFERENCE).is_dir():

@@ -248,7 +248,7 @@ def main(
     existing_dir("--db_model", db_model)
     if not (math.isfinite(window_s) and window_s >= 0):
         raise UserError(f"--window_s must be a finite number >= 0, not {window_s}.")
-    output_file("--output", output)
+    output_file("--output", output, [scene_dir, db_model])
     positive("--shuffle_query_radio", shuffle_query_radio, zero=True)
     entries: dict[str, dict] = {}
     vocabulary: list[str] = []

@@ -521,7 +521,8 @@ def check_args(args: argparse.Namespace) -> None:
             inputs.append(path)
     positive("--num", getattr(args, "num", None))
     positive("--num_loc", getattr(args, "num_loc", None))
-    output_file("--output", args.output, inputs)
+    folders = [getattr(args, "scene", None), getattr(args, "reference_sfm", None)]
+    output_file("--output", args.output, inputs + folders)
 
 
 def read_estimates(args: argparse.Namespace, truth: Mapping[str, np.ndarray]

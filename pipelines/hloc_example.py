@@ -117,7 +117,7 @@ def check_args(args: argparse.Namespace) -> tuple[list[str], list[str], dict | N
     if args.checkpoint is not None:
         with about("--checkpoint"):
             read_checkpoint(args.checkpoint)
-    output_dir("--outputs", args.outputs)
+    output_dir("--outputs", args.outputs, [args.dataset])
     existing_dir("--dataset", args.dataset)
     for path in (args.dataset / "images", args.dataset / REFERENCE, args.dataset / QUERY_LIST):
         if not path.exists():

@@ -546,8 +546,8 @@ def check_args(args: argparse.Namespace) -> None:
     matching.check_conf(args.label_matcher, "--label_matcher")
     local_conf(args)
     existing_dir("--scene_dir", args.scene_dir)
-    output_dir("--outputs", args.outputs)
-    output_file("--json", args.json)
+    output_dir("--outputs", args.outputs, [args.scene_dir])
+    output_file("--json", args.json, [args.scene_dir])
     for flag in ("checkpoint", "csa_checkpoint"):
         existing_file(f"--{flag}", getattr(args, flag))
         if getattr(args, flag) is not None:

@@ -98,7 +98,7 @@ def check_inputs(reference_sfm: Path, features: Path, global_descriptors: Path, 
     positive("--seed", seed, zero=True)
     positive("--train_seed", train_seed, zero=True)
     existing_dir("--reference_sfm", reference_sfm)
-    output_dir("--output", output)
+    output_dir("--output", output, [reference_sfm])
     if Path(output).resolve() == Path(reference_sfm).resolve():
         raise UserError(f"--output: {output} is the --reference_sfm folder; pass another one.")
     with about("--reference_sfm"):

@@ -73,6 +73,12 @@ def checkpoint_with_a_nan_weight(t, g) -> Path:
     return t / "nan.pt"
 
 
+def scene_copy(g, t) -> Path:
+    """A copy of the tiny scene under `t` (watched with the rest of `t`)."""
+    shutil.copytree(g.scene, t / "scene")
+    return t / "scene"
+
+
 def image_list(t, names) -> Path:
     path = t / "list.txt"
     path.write_text("".join(f"{n}\n" for n in names))
@@ -199,6 +205,10 @@ CASES = [
          lambda g, t: ["--scene_dir", edited_scene(g, t, "map", "sensors.txt", zero_focal),
                        "--output", t / "side.h5"],
          lambda g, t: [line_of(g, t, "map", "sensors.txt", "PINHOLE"), "focal"]),
+    Case("side-info-output-onto-the-scene", SIDE,
+         lambda g, t: ["--scene_dir", scene_copy(g, t), "--output",
+                       t / "scene" / "sessions" / "map" / "images.txt"],
+         lambda g, t: ["--output", "inside the input folder", t / "scene"]),
     Case("side-info-output-folder", SIDE,
          lambda g, t: ["--scene_dir", g.scene, "--output", bad_file(t, "folder")],
          lambda g, t: ["--output", t / "bad-folder"]),
