@@ -99,6 +99,8 @@ def build_extractor(model_conf: dict, device: torch.device) -> torch.nn.Module:
 def read_image(path: Path, name: str | None = None) -> np.ndarray:
     """An RGB uint8 (H, W, 3) image; MissingInputError / ImageDecodeError naming the image."""
     label = name or str(path)
+    if Path(path).is_dir():
+        raise FormatError(f"Image {label} at {path} is a folder, not an image file.")
     if not Path(path).is_file():
         raise MissingInputError(f"Image {label} does not exist at {path}.")
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)

@@ -61,6 +61,28 @@ def test_atomic_path_leaves_nothing_on_failure(tmp_path):
     assert out.read_text() == "whole" and len(list(tmp_path.iterdir())) == 1
 
 
+def test_a_write_error_names_the_output_not_its_temporary(tmp_path):
+    import errno
+
+    out = tmp_path / "out.h5"
+    with pytest.raises(OSError) as exc:
+        with io.atomic_path(out) as tmp:
+            raise OSError(errno.ENOSPC, "No space left on device", str(tmp) + ".part")
+    assert exc.value.filename == str(out) and exc.value.errno == errno.ENOSPC
+    with pytest.raises(OSError) as exc:  # another file named: kept
+        with io.atomic_path(out):
+            raise OSError(errno.ENOENT, "No such file", str(tmp_path / "input.txt"))
+    assert exc.value.filename == str(tmp_path / "input.txt")
+
+
+def test_a_folder_in_place_of_an_image_is_named_a_folder(tmp_path):
+    from gcsa_hloc.features import read_image
+
+    (tmp_path / "img.jpg").mkdir()
+    with pytest.raises(FormatError, match="img.jpg is a folder, not an image file"):
+        read_image(tmp_path / "img.jpg", "map/img.jpg")
+
+
 def test_pairs_roundtrip_and_errors(tmp_path):
     pairs = [("q/1.jpg", "db/2.jpg"), ("q/1.jpg", "db/3.jpg"), ("q/2.jpg", "db/2.jpg")]
     path = tmp_path / "pairs.txt"

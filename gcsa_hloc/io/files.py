@@ -59,8 +59,9 @@ def atomic_path(path: Path | str) -> Iterator[Path]:
         if tmp.is_dir() and path.is_dir():
             _remove(path)
         os.replace(tmp, path)
-    except OSError as err:
-        if err.filename is None and err.errno is not None:  # a write error names no file
+    except OSError as err:  # a write error names the output, not no file or the temporary
+        if err.errno is not None and (err.filename is None
+                                      or str(err.filename).startswith(str(tmp))):
             raise OSError(err.errno, err.strerror, str(path)) from err
         raise
     finally:
