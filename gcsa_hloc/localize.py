@@ -298,7 +298,7 @@ def localize(
     keypoints = read_keypoints(features, qnames)
     map_names = sorted({d for _, d in pairs})
     counts = keypoint_counts(features, map_names)
-    observed = {d: point3D_ids(model_images[d], counts[d]) for d in map_names}
+    observed = {d: point3D_ids(model_images[d], counts.get(d, 0)) for d in map_names}
     corr = _correspondences(reconstruction, observed, qnames, keypoints, pairs, matches)
     dindex = {d: i for i, d in enumerate(observed)}
     retrieved: dict[str, list[int]] = defaultdict(list)

@@ -117,12 +117,12 @@ def check_args(args: argparse.Namespace) -> tuple[list[str], list[str], dict | N
     if args.checkpoint is not None:
         with about("--checkpoint"):
             read_checkpoint(args.checkpoint)
-    output_dir("--outputs", args.outputs, [args.dataset])
     existing_dir("--dataset", args.dataset)
     for path in (args.dataset / "images", args.dataset / REFERENCE, args.dataset / QUERY_LIST):
         if not path.exists():
             raise MissingInputError(f"--dataset: {path} does not exist: is {args.dataset} in "
                                     "hloc's layout (python -m gcsa_hloc.hloc_export)?")
+    output_dir("--outputs", args.outputs, [args.dataset])
     with about("--dataset"):
         db_names = sorted(im.name for im in read_model(args.dataset / REFERENCE).images.values())
         query_names = read_image_list(args.dataset / QUERY_LIST)

@@ -62,7 +62,7 @@ from gcsa_hloc.io import (pairs_to_retrieval, read_pairs, read_results, write_re
 from gcsa_hloc.labels import load_labels
 from gcsa_hloc.model import read_checkpoint
 from gcsa_hloc.rerank import LEARNED, RERANKERS
-from gcsa_hloc.steps import Step, Steps
+from gcsa_hloc.steps import Step, Steps, stable_hash
 
 if TYPE_CHECKING:  # importing pycolmap before numpy breaks Pillow's PNG writer (a zlib clash)
     import pycolmap
@@ -262,7 +262,7 @@ def extract_features(run: Run, conf: dict | str) -> Step:
 def describe_globally(run: Run, feats: Step, conf: dict | str) -> Step:
     """Global descriptors of map and queries, the vocabulary fitted on the map."""
     step = run.steps.step("global", run.args.global_features, conf, features=feats,
-                          fit=run.session(run.args.map_session))
+                          fit=stable_hash(run.map_names))  # the images it reads, not their poses
     with run.timer("global descriptors"):
         global_features.main(conf, feats / "features.h5", image_list=run.map_names + run.query_names,
                              global_path=step / "global-feats.h5", fit_list=run.map_names,

@@ -183,7 +183,7 @@ def test_query_session_without_ground_truth_is_localized_not_evaluated(run, tmp_
              "--queries", "query_val_phone", *ARGS])
     assert "query_val_phone has no ground truth" in caplog.text
     assert results["rerankers"]["none"]["localization"] == {}
-    poses = out / results["rerankers"]["none"]["poses"]["top1"] / "poses_tiny-nogt_query_val_phone.txt"
+    poses = out / results["rerankers"]["none"]["poses"]["top1"] / "poses_query_val_phone.txt"
     lines = [line for line in poses.read_text().splitlines() if not line.startswith("#")]
     assert 0 < len(lines) <= 8  # localized phone queries (no fallback pose for failures)
 
@@ -230,10 +230,12 @@ def test_comparison_trains_variants_and_tables_every_reranker(run):
 
 
 def test_bad_scene_dir_exits_with_message(tmp_path):
+    (tmp_path / "scene").mkdir()
     with pytest.raises(SystemExit, match="not a LaMAR scene"):
-        lamar_localize.main(["--scene_dir", str(tmp_path), "--outputs", str(tmp_path / "o")])
+        lamar_localize.main(["--scene_dir", str(tmp_path / "scene"), "--outputs",
+                             str(tmp_path / "o")])
     with pytest.raises(SystemExit, match="unknown re-ranker"):
-        lamar_localize.main(["--scene_dir", str(tmp_path), "--reranker", "magic"])
+        lamar_localize.main(["--scene_dir", str(tmp_path / "scene"), "--reranker", "magic"])
 
 
 # ---- the step layer: cache by data identity, safe concurrent appends (issue 10) ----
@@ -254,6 +256,24 @@ def test_scene_edited_in_place_recomputes_side_info_and_results(run, tmp_path):
     assert after["steps"]["side_info"] != before["steps"]["side_info"]
     assert after["steps"]["features"] == before["steps"]["features"]  # the images did not change
     assert after["rerankers"]["radio_filter"]["retrieval"] != before["rerankers"]["radio_filter"]["retrieval"]
+
+
+def test_a_moved_map_pose_keeps_the_descriptors(run, tmp_path):
+    """The global descriptors read the map's images, not their poses: moving one map camera
+    by 1 cm recomputes the side information and the map, not the VLAD step."""
+    _, out, first = run
+    scene = scene_copy(run, tmp_path, "tiny-moved")
+    path = scene / "sessions" / "map" / "trajectories.txt"
+    lines = path.read_text().splitlines()
+    fields = lines[-1].split(",")
+    fields[-1] = f" {float(fields[-1]) + 0.01:.9f}"
+    path.write_text("\n".join([*lines[:-1], ",".join(fields)]) + "\n")
+    moved = lamar_localize.main(["--scene_dir", str(scene), "--outputs", str(out), "--reranker",
+                                 "none", "--no_pictures", *FAST])
+    assert moved["steps"]["global"] == first["steps"]["global"]
+    assert moved["steps"]["features"] == first["steps"]["features"]
+    assert moved["steps"]["side_info"] != first["steps"]["side_info"]
+    assert moved["steps"]["sfm"] != first["steps"]["sfm"]
 
 
 def test_another_scene_in_a_folder_of_the_same_name_shares_nothing(run, tmp_path):

@@ -1,4 +1,5 @@
 """Two-stage training on a toy problem: it learns, resumes exactly, fails clearly, runs DDP."""
+import shutil
 import socket
 from pathlib import Path
 
@@ -10,6 +11,7 @@ import torch.distributed as dist
 import torch.multiprocessing as mp
 
 from gcsa_hloc import labels, train, train_conf
+from gcsa_hloc.errors import FormatError
 from gcsa_hloc.evaluate import retrieval_metrics
 from gcsa_hloc.io import write_global_descriptors
 from gcsa_hloc.labels import load_table
@@ -212,10 +214,16 @@ def test_empty_training_set_is_an_error(tmp_path):
         _run(root, root / "out", {**CONF, "affinities": []})
 
 
-def test_nan_loss_is_an_error(toy):
+def test_nan_descriptors_are_refused_and_a_nan_loss_is_an_error(toy, monkeypatch):
+    good = toy / "desc.h5"
     names = [f"map/raw_data/{i:04d}.jpg" for i in range(240)]
-    write_global_descriptors(toy / "desc.h5", names, np.full((240, D), np.nan, np.float32))
-    with pytest.raises(FloatingPointError, match="loss"):
+    shutil.copy(good, toy / "good.h5")
+    write_global_descriptors(good, names, np.full((240, D), np.nan, np.float32))
+    with pytest.raises(FormatError, match="not finite"):  # before any training
+        _run(toy, toy / "out", {**CONF, "affinities": []})
+    shutil.copy(toy / "good.h5", good)
+    monkeypatch.setattr(train.Objective, "forward", lambda self, *a: torch.tensor(float("nan")))
+    with pytest.raises(FloatingPointError, match="loss"):  # a diverged training stops
         _run(toy, toy / "out", {**CONF, "affinities": []})
 
 

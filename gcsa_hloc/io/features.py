@@ -153,9 +153,11 @@ def read_keypoints(path: Path, names: Iterable[str]) -> dict[str, tuple[np.ndarr
 
 
 def keypoint_counts(path: Path, names: Iterable[str]) -> dict[str, int]:
-    """{name: number of keypoints} from the shapes of the `keypoints` datasets (none read)."""
+    """{name: number of keypoints} from the shapes of the `keypoints` datasets (none read), of
+    the `names` the file holds (hloc's localization may get a file of the queries alone)."""
     with opened_h5(path) as fd:
-        return {n: int(image_group(fd, n, ("keypoints",))["keypoints"].shape[0]) for n in names}
+        return {n: int(image_group(fd, n, ("keypoints",))["keypoints"].shape[0])
+                for n in names if isinstance(fd.get(n), h5py.Group)}
 
 
 def read_features(path: Path, name: str, hfile: h5py.File | None = None) -> dict[str, np.ndarray]:
