@@ -330,3 +330,31 @@ def test_scene_files_are_checked(tmp_path):
     rooms.write_text("# image, floor, room\nmap/a.jpg, one, 2\n")
     with pytest.raises(UserError, match="synthetic_rooms.txt:2"):
         synthetic.load_image_rooms(tmp_path)
+
+
+def test_ctrl_c_while_rendering_ends_in_one_line(tmp_path):
+    """Ctrl-C (SIGINT to the whole process group, as a terminal sends it) while the render
+    workers run: one `interrupted:` line, exit 130, no worker traceback and no native stack
+    dump (the workers used to print 46 lines of them)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", SYNTH, "--output", str(tmp_path / "scene"), "--preset", "default",
+         "--num_workers", "2"], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+        start_new_session=True)
+    seen = ""
+    while "render:" not in seen:  # the progress bar of the render pool
+        char = proc.stderr.read(1)
+        assert char, seen[-2000:]
+        seen += char
+    os.killpg(proc.pid, signal.SIGINT)
+    err = seen + proc.stderr.read()
+    proc.wait(timeout=120)
+    lines = [line for line in err.replace("\r", "\n").splitlines()
+             if line.strip() and not line.startswith("render:")
+             and not line.startswith("[")]  # log lines of the generator
+    assert proc.returncode in (130, -signal.SIGINT), err[-3000:]
+    assert len(lines) == 1 and lines[0].startswith("interrupted:"), lines[:20]

@@ -3,6 +3,7 @@ and the rendering of a scene's images (exposure, noise, JPEG) by a pool of forke
 from __future__ import annotations
 
 import multiprocessing
+import signal
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -169,7 +170,15 @@ def render_images(building: Building, jobs: list[RenderJob], num_workers: int) -
         return
     # fork: the workers get the building from the parent's memory through `initargs`, without
     # pickling it (its textures are megabytes)
-    pool = multiprocessing.get_context("fork").Pool(workers, _init_worker, (building,))
+    # the workers are forked ignoring Ctrl-C (the parent reports it, in one line) and with
+    # SIGTERM blocked until _init_worker has made it quiet
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
+    try:
+        pool = multiprocessing.get_context("fork").Pool(workers, _init_worker, (building,))
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
+        signal.signal(signal.SIGINT, handler)
     try:
         for _ in tqdm(pool.imap_unordered(_render_in_worker, jobs, chunksize=4),
                       total=len(jobs), desc="render", disable=len(jobs) < 100):
@@ -191,6 +200,10 @@ def _init_worker(building: Building) -> None:
     global _worker_building
     _worker_building = building
     threadpool_limits(1, "blas")
+    # `pool.terminate()` ends the worker quietly, without the stack dump of the SIGTERM
+    # handler that pycolmap's glog installed
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGTERM})
 
 
 def _render_in_worker(job: RenderJob) -> None:
