@@ -20,7 +20,6 @@ capture; `--db_model MODEL` adds (or alone writes) database poses from a COLMAP 
 from __future__ import annotations
 
 import argparse
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -246,8 +245,7 @@ def main(
         raise UnknownNameError(f"--query_poses must be one of {QUERY_POSES}, got {query_poses!r}.")
     existing_dir("--scene_dir", scene_dir)
     existing_dir("--db_model", db_model)
-    if not (math.isfinite(window_s) and window_s >= 0):
-        raise UserError(f"--window_s must be a finite number >= 0, not {window_s}.")
+    positive("--window_s", window_s, zero=True)
     output_file("--output", output, [scene_dir, db_model])
     positive("--shuffle_query_radio", shuffle_query_radio, zero=True)
     entries: dict[str, dict] = {}

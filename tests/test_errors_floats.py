@@ -47,6 +47,7 @@ def float_options(parser: argparse.ArgumentParser, prefix: tuple[str, ...] = ()
 FLOATS = [(module, sub, action.option_strings[-1], action.type)
           for module, entry in command_line_modules()
           for sub, action in float_options(parser_of(module, entry))]
+IDS = [f"{m}{''.join(' ' + s for s in sub)} {f}" for m, sub, f, _ in FLOATS]
 
 
 def test_the_float_flags_are_found():
@@ -56,15 +57,13 @@ def test_the_float_flags_are_found():
     assert len(FLOATS) >= 20
 
 
-@pytest.mark.parametrize("module, sub, flag, kind", FLOATS,
-                         ids=[f"{m}{''.join(' ' + s for s in sub)} {f}" for m, sub, f, _ in FLOATS])
+@pytest.mark.parametrize("module, sub, flag, kind", FLOATS, ids=IDS)
 def test_float_flag_is_parsed_as_a_finite_number(module, sub, flag, kind):
     assert kind is finite_float, f"{module} {flag}: parsed with {kind}, which lets NaN and inf in"
 
 
 @pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
-@pytest.mark.parametrize("module, sub, flag, kind", FLOATS,
-                         ids=[f"{m}{''.join(' ' + s for s in sub)} {f}" for m, sub, f, _ in FLOATS])
+@pytest.mark.parametrize("module, sub, flag, kind", FLOATS, ids=IDS)
 def test_non_finite_value_is_refused(module, sub, flag, kind, value, tmp_path):
     tree = Tree(tmp_path)
     proc = run_cli(module, [*sub, f"{flag}={value}"])
