@@ -41,6 +41,9 @@ from .io import opened_h5, read_model, write_h5
 
 DELTA_MAX = 500.0  # metres; radio sources not observed
 QUERY_POSES = ("none", "prior", "gt")
+# how `load_side_info` reads a file, in the identity of what is computed from one (a training,
+# re-ranked pairs): results read from float32 poses are recomputed
+READ_AS = {"poses": "float64"}
 
 
 @dataclass
@@ -48,14 +51,14 @@ class SideInfo:
     """Side information of `names` as torch tensors with aligned rows (NaN where unknown)."""
 
     names: list[str]
-    cam_to_world: Tensor  # (N, 4, 4) float32
+    cam_to_world: Tensor  # (N, 4, 4) float64, as stored: the FoV radius and 3 m cuts are exact
     has_pose: Tensor  # (N,) bool
-    heading: Tensor  # (N,) float32, radians ccw from +x
+    heading: Tensor  # (N,) float64, radians ccw from +x
     has_heading: Tensor  # (N,) bool
     radio: Tensor  # (N, V) float32, DELTA_MAX = not observed
     has_radio: Tensor  # (N,) bool: at least one source observed
-    intrinsics: Tensor  # (N, 4) float32 fx, fy, cx, cy (COLMAP pixels)
-    image_size: Tensor  # (N, 2) float32 w, h
+    intrinsics: Tensor  # (N, 4) float64 fx, fy, cx, cy (COLMAP pixels)
+    image_size: Tensor  # (N, 2) float64 w, h
     vocabulary: list[str]
 
     def rows(self, names: Sequence[str]) -> Tensor:
@@ -331,11 +334,11 @@ def load_side_info(path: Path | str, names: Sequence[str]) -> SideInfo:
             )
         vocabulary = [v.decode() if isinstance(v, bytes) else str(v)
                       for v in fd.attrs.get("radio_vocabulary", [])]
-        pose = np.full((n, 4, 4), np.nan, np.float32)
-        heading = np.full(n, np.nan, np.float32)
+        pose = np.full((n, 4, 4), np.nan, np.float64)
+        heading = np.full(n, np.nan, np.float64)
         radio = np.full((n, len(vocabulary)), DELTA_MAX, np.float32)
-        intrinsics = np.full((n, 4), np.nan, np.float32)
-        size = np.full((n, 2), np.nan, np.float32)
+        intrinsics = np.full((n, 4), np.nan, np.float64)
+        size = np.full((n, 2), np.nan, np.float64)
         for i, name in enumerate(names):
             grp = fd[name]
             T = _dataset(grp, path, name, "cam_to_world", (4, 4))

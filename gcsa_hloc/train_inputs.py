@@ -17,6 +17,7 @@ from .affinity import NEEDS
 from .errors import UnknownNameError, UserError, about, existing_file, output_dir
 from .io import h5_items, opened_h5
 from .labels import load_labels
+from .side_info import READ_AS
 from .steps import DigestCache
 
 
@@ -93,6 +94,7 @@ def data_identity(train: Path, val: Sequence[Path], global_descriptors: Sequence
     digests = DigestCache(cache)
     identity = {"train": digests.digest(train), "val": [digests.digest(v) for v in val],
                 "global_descriptors": [digests.digest(g) for g in global_descriptors],
-                "side_info": None if side_info is None else digests.digest(side_info)}
+                "side_info": None if side_info is None else digests.digest(side_info),
+                **({"side_info_read_as": READ_AS} if side_info else {})}
     digests.save()
     return identity

@@ -274,7 +274,8 @@ def side_information(run: Run) -> Step:
     """Database poses and radio descriptors (past-only window for queries)."""
     sessions = [run.args.map_session, *run.queries]
     shuffle = run.args.seed if run.args.shuffle_query_radio else None
-    conf = {"sessions": sessions, **({"shuffle_query_radio": shuffle} if shuffle is not None else {})}
+    conf = {"sessions": sessions, **({"shuffle_query_radio": shuffle} if shuffle is not None else {}),
+            "read_as": side_info.READ_AS}
     step = run.steps.step("side_info", "lamar" if shuffle is None else "lamar-shuffled", conf,
                           **run.sessions(sessions))
     if not step.done:

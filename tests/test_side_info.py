@@ -144,6 +144,27 @@ def test_query_poses_option_and_colmap_model(tiny_scene, tmp_path):
     np.testing.assert_allclose(side.cam_to_world.numpy(), np.stack([r.cam_to_world for r in db]), atol=1e-4)
 
 
+def test_poses_stay_float64_to_the_3m_cut(tmp_path):
+    """Two cameras at one place, 3 m + 1e-8 apart in height: exactly, beyond the 3 m cut. A
+    pose read into float32 rounds the gap to 3.0 and keeps the pair at overlap 1."""
+    from gcsa_hloc.affinity import positional_db
+
+    low, high = np.eye(4), np.eye(4)
+    low[:3, 3], high[:3, 3] = [12.3, -4.56, 0.0], [12.3, -4.56, 3.0 + 1e-8]
+    entries = {"a.jpg": side_info.pose_entry(low), "b.jpg": side_info.pose_entry(high)}
+    path = side_info.write_side_info(tmp_path / "side.h5", entries, [], 5.0)
+    side = load_side_info(path, ["a.jpg", "b.jpg"])
+    assert side.cam_to_world.dtype == torch.float64
+    assert torch.equal(side.cam_to_world[1], torch.from_numpy(high))
+    overlap = positional_db(side.cam_to_world[None], side.has_pose[None])[0]
+    assert overlap[0, 1] == 0.0 and overlap[0, 0] == 1.0
+    high[2, 3] = 3.0 - 1e-8  # within the cut: the same place, full overlap
+    side = load_side_info(side_info.write_side_info(
+        tmp_path / "side2.h5", {**entries, "b.jpg": side_info.pose_entry(high)}, [], 5.0),
+        ["a.jpg", "b.jpg"])
+    assert float(positional_db(side.cam_to_world[None], side.has_pose[None])[0, 0, 1]) == 1.0
+
+
 def test_loader_errors(tiny_side, tmp_path):
     with pytest.raises(KeyError, match="lacks 1 image.*nope.jpg"):
         load_side_info(tiny_side, ["nope.jpg"])
