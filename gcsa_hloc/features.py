@@ -271,8 +271,9 @@ def cli(argv: Sequence[str] | None = None) -> Path:
     positive("--resize_max", args.resize_max)
     existing_dir("--image_dir", args.image_dir)
     existing_file("--image_list", args.image_list)
-    output_dir("--export_dir", args.export_dir)
-    check_h5_output("--feature_path", args.feature_path, [args.image_list])
+    inputs = [args.image_dir, args.image_list]
+    output_dir("--export_dir", args.export_dir, inputs)
+    check_h5_output("--feature_path", args.feature_path, inputs)
     conf = args.conf
     if conf in confs:
         conf = {**confs[conf], "model": dict(confs[conf]["model"]),

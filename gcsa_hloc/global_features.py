@@ -297,15 +297,15 @@ def cli(argv: Sequence[str] | None = None) -> Path:
     existing_dir("--image_dir", args.image_dir)
     existing_file("--image_list", args.image_list)
     existing_file("--fit_list", args.fit_list)
-    output_dir("--export_dir", args.export_dir)
-    inputs = [args.features, args.image_list, args.fit_list, args.vocabulary]
-    check_h5_output("--global_path", args.global_path, inputs)
+    inputs = [args.features, args.image_list, args.fit_list, args.image_dir]
+    output_dir("--export_dir", args.export_dir, inputs)
+    check_h5_output("--global_path", args.global_path, [*inputs, args.vocabulary])
     if args.vocabulary is not None:
         if args.vocabulary.exists():
             existing_file("--vocabulary", args.vocabulary)
             read_vocabulary(args.vocabulary)
         else:
-            output_file("--vocabulary", args.vocabulary)
+            output_file("--vocabulary", args.vocabulary, inputs)
     conf = args.conf
     if ours and args.num_clusters is not None:
         conf = {**confs[conf], "num_clusters": args.num_clusters}

@@ -491,7 +491,8 @@ def cli(argv: Sequence[str] | None = None) -> Path:
     inputs = [args.features, *args.global_descriptors]
     output_file("--output", args.output,
                 inputs + [args.matches, args.scene, args.reference_sfm])
-    check_h5_output("--matches", args.matches, inputs + [args.output])
+    check_h5_output("--matches", args.matches,
+                    inputs + [args.output, args.scene, args.reference_sfm])
     if args.scene is not None:
         capture = Capture(args.scene)
         check_sessions(capture, [args.map_session], "--map_session")

@@ -488,8 +488,9 @@ def cli(argv: Sequence[str] | None = None) -> Path | pycolmap.Reconstruction:
     existing_dir("--reference_sfm", args.reference_sfm)
     existing_file("--queries", args.queries)
     existing_dir("--scene", args.scene)
-    output_file("--results", args.results, [*inputs, args.queries])
-    output_file("--lamar_output", args.lamar_output, [*inputs, args.results])
+    folders = [args.reference_sfm, args.scene]
+    output_file("--results", args.results, [*inputs, *folders, args.queries])
+    output_file("--lamar_output", args.lamar_output, [*inputs, *folders, args.results])
     if args.scene is not None:
         cap = Capture(args.scene)
         check_sessions(cap, args.query_sessions, "--query_sessions")

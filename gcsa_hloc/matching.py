@@ -329,16 +329,16 @@ def cli(argv: Sequence[str] | None = None) -> Path:
     resolve_device(args.device)
     existing_file("--pairs", args.pairs)
     feats: Path | str = Path(args.features)
+    features = feats
     if not feats.exists() and args.export_dir is not None:
         feats = args.features  # a features name in export_dir
-        existing_file("--features", args.export_dir / f"{feats}.h5")
-    else:
-        existing_file("--features", feats)
-        if args.matches is None:
-            parser.error("--features is a path: give --matches")
+        features = args.export_dir / f"{feats}.h5"
+    existing_file("--features", features)
+    if isinstance(feats, Path) and args.matches is None:
+        parser.error("--features is a path: give --matches")
     existing_file("--features_ref", args.features_ref)
     output_dir("--export_dir", args.export_dir)
-    check_h5_output("--matches", args.matches, [args.pairs, args.features, args.features_ref])
+    check_h5_output("--matches", args.matches, [args.pairs, features, args.features_ref])
     return main(args.conf, args.pairs, feats, args.export_dir, args.matches, args.features_ref,
                 args.overwrite, args.device)
 

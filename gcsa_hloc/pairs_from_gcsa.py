@@ -90,18 +90,18 @@ def _check_paths(descriptors: Path, db_descriptors: list[Path] | None, side_info
                  checkpoint: Path | None, db_model: Path | None, image_lists: Sequence,
                  output: Path, scores: Path | None) -> None:
     """Inputs exist and are files (a folder for --db_model); outputs are writable files that
-    replace no input (nor each other)."""
+    replace no input (nor each other) and lie outside --db_model."""
     existing_file("--descriptors", descriptors)
     for path in db_descriptors or []:
         existing_file("--db_descriptors", path)
     existing_file("--side_info", side_info)
     existing_file("--checkpoint", checkpoint)
     existing_dir("--db_model", db_model)
-    files = [descriptors, *(db_descriptors or []), side_info, checkpoint,
-             *(p for p in image_lists if isinstance(p, (str, Path)))]
-    output_file("--output", output, inputs=files)
+    inputs = [descriptors, *(db_descriptors or []), side_info, checkpoint, db_model,
+              *(p for p in image_lists if isinstance(p, (str, Path)))]
+    output_file("--output", output, inputs)
     if scores is not None:
-        output_file("--scores", scores, inputs=files)
+        output_file("--scores", scores, inputs)
         if Path(scores).resolve() == Path(output).resolve():
             raise UserError(f"--scores: {scores} is also --output; give the scores another path.")
 

@@ -70,9 +70,10 @@ def load_model(reference: pycolmap.Reconstruction | Path) -> pycolmap.Reconstruc
 
 def check_sfm_dir(flag: str, path: Path, inputs: Sequence[Path] = ()) -> None:
     """Refuse an output model folder that is a file, holds one of `inputs`, or is an existing
-    non-empty folder that is not a triangulation output: it is replaced as a whole."""
+    non-empty folder that is not a triangulation output: it is replaced as a whole; or that
+    is or lies inside an input folder of `inputs` (a scene)."""
     path = Path(path)
-    output_dir(flag, path)
+    output_dir(flag, path, inputs)
     for other in inputs:
         if other is not None and path.resolve() in (Path(other).resolve(),
                                                     *Path(other).resolve().parents):

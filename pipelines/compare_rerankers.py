@@ -19,7 +19,7 @@ from typing import Sequence
 
 from gcsa_hloc import evaluate, logger, report, train, train_inputs
 from gcsa_hloc.errors import (FormatError, UnknownNameError, UserError, command, existing_dir,
-                              existing_file, output_dir, positive)
+                              existing_file, output_dir, output_file, positive)
 from gcsa_hloc.train_conf import CONFS as TRAIN_CONFS
 
 # table label -> (method, training conf overrides)
@@ -90,21 +90,24 @@ def main(
     global_descriptors, side_info = found["global_descriptors"], found["side_info"]
     fitted = train.fit_to_labels({**TRAIN_CONFS[train_conf], "seed": train_seed}, fit, "--fit")
     compare = Path(results).parent / "compare"
+    seed = f"-seed{train_seed}" if train_seed else ""
+    summary = compare / f"{train_conf}{seed}.json"
     output_dir("--results", compare)
+    for path in (summary, summary.with_suffix(".png")):  # written last: refused before training
+        output_file("--results", path, [results, *found.values()])
     checkpoints = {}
     for label in variants or VARIANTS:
         method, overrides = VARIANTS[label]
         conf = {**fitted, **overrides}
-        out = compare / (f"{train_conf}-{label.replace(' ', '_').replace('+', 'p')}"
-                         + (f"-seed{train_seed}" if train_seed else ""))
+        out = compare / f"{train_conf}-{label.replace(' ', '_').replace('+', 'p')}{seed}"
         logger.info("Training %s into %s.", label, out)
         checkpoints[label] = train.main(conf, fit, [select], [global_descriptors], out,
                                         side_info=side_info, method=method)
         stage1 = out / "stage1" / "best.pt"  # absent where W is the identity
         if method == "gcsa" and stage1.exists():
             checkpoints[f"{label} (stage 1 only)"] = stage1
-    return evaluate.main([val], [global_descriptors], compare / f"{train_conf}{f'-seed{train_seed}' if train_seed else ''}.json",
-                         side_info=side_info, checkpoints=checkpoints)
+    return evaluate.main([val], [global_descriptors], summary, side_info=side_info,
+                         checkpoints=checkpoints)
 
 
 @command

@@ -548,7 +548,7 @@ def check_args(args: argparse.Namespace) -> None:
     local_conf(args)
     existing_dir("--scene_dir", args.scene_dir)
     output_dir("--outputs", args.outputs, [args.scene_dir])
-    output_file("--json", args.json, [args.scene_dir])
+    output_file("--json", args.json, [args.scene_dir, args.checkpoint, args.csa_checkpoint])
     for flag in ("checkpoint", "csa_checkpoint"):
         existing_file(f"--{flag}", getattr(args, flag))
         if getattr(args, flag) is not None:

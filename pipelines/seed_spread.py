@@ -167,8 +167,8 @@ def run_seeds(seeds: Sequence[int], main_argv: Sequence[str], output: Path | Non
             scene += f"-seed{args.seed}"
         seeds_text = "-".join(map(str, seeds))
         output = args.outputs / "results" / f"spread-{scene}-{flag[2:]}s{seeds_text}.json"
-    output_file("--output", output)
     paths = [seed_json(args, s, flag) for s in seeds]
+    output_file("--output", output, [args.scene_dir, *paths])
     for seed, path in zip(seeds, paths):
         logger.info("Main job with %s %d into %s.", flag, seed, path)
         lamar_localize.main([*main_argv, flag, str(seed), "--json", str(path)])

@@ -99,8 +99,6 @@ def check_inputs(reference_sfm: Path, features: Path, global_descriptors: Path, 
     positive("--train_seed", train_seed, zero=True)
     existing_dir("--reference_sfm", reference_sfm)
     output_dir("--output", output, [reference_sfm])
-    if Path(output).resolve() == Path(reference_sfm).resolve():
-        raise UserError(f"--output: {output} is the --reference_sfm folder; pass another one.")
     with about("--reference_sfm"):
         names, _, poses = ground_truth.posed_model_images(Path(reference_sfm))
     model = f"the model {reference_sfm}"

@@ -2,31 +2,12 @@
 before any work. The flags are read from the parsers themselves, so a new float flag gets its
 two cases without being listed here, and a flag parsed with plain `float` fails the suite."""
 import argparse
-import importlib
-from unittest import mock
 
 import pytest
 
 from clitest import Tree, assert_fails_cleanly, run_cli
 from gcsa_hloc.errors import finite_float
-from test_errors_harness import command_line_modules
-
-
-class Parsed(BaseException):
-    """Raised instead of parsing: carries the parser the command line built."""
-
-
-def parser_of(module: str, entry: str) -> argparse.ArgumentParser:
-    """The argument parser of a command line, caught when its entry point parses."""
-    def stop(self, *args, **kwargs):
-        raise Parsed(self)
-
-    with mock.patch.object(argparse.ArgumentParser, "parse_args", stop):
-        try:
-            getattr(importlib.import_module(module), entry)([])
-        except Parsed as parsed:
-            return parsed.args[0]
-    raise AssertionError(f"{module}.{entry}([]) parsed no arguments")
+from test_errors_harness import command_line_modules, parser_of
 
 
 def float_options(parser: argparse.ArgumentParser, prefix: tuple[str, ...] = ()

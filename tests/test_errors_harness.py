@@ -1,7 +1,10 @@
-"""The error harness itself: a clean failure passes, a traceback or a changed file does not."""
+"""The error harness itself: a clean failure passes, a traceback or a changed file does not;
+every command line has error cases, among them one of an output onto an input."""
+import argparse
 import importlib
 import re
 from pathlib import Path
+from unittest import mock
 
 import pytest
 
@@ -45,6 +48,55 @@ def command_line_modules():
     return found
 
 
+class Parsed(BaseException):
+    """Raised instead of parsing: carries the parser the command line built."""
+
+
+def parser_of(module: str, entry: str) -> argparse.ArgumentParser:
+    """The argument parser of a command line, caught when its entry point parses."""
+    def stop(self, *args, **kwargs):
+        raise Parsed(self)
+
+    with mock.patch.object(argparse.ArgumentParser, "parse_args", stop):
+        try:
+            getattr(importlib.import_module(module), entry)([])
+        except Parsed as parsed:
+            return parsed.args[0]
+    raise AssertionError(f"{module}.{entry}([]) parsed no arguments")
+
+
+def subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """The subcommands of a command line (none for most), by name."""
+    return {name: sub for action in parser._actions
+            if isinstance(action, argparse._SubParsersAction)
+            for name, sub in action.choices.items()}
+
+
+def path_flags(parser: argparse.ArgumentParser) -> set[str]:
+    """The flags that take a path, of a parser and its subcommands."""
+    own = {a.option_strings[-1] for a in parser._actions if a.option_strings and a.type is Path}
+    return own.union(*map(path_flags, subparsers(parser).values()))
+
+
+def error_cases() -> list[Case]:
+    """Every `Case` that the test_errors_* modules run (their lists of cases)."""
+    modules = [importlib.import_module(p.stem)
+               for p in sorted(Path(__file__).parent.glob("test_errors_*.py"))]
+    return [case for module in modules for value in vars(module).values()
+            if isinstance(value, list) for case in value if isinstance(case, Case)]
+
+
+# An output case: the output is an input, or lies inside an input folder.
+OUTPUT_ONTO_INPUT = re.compile(r"output-(inside|is)-(an-)?input|output-is-the-")
+# The command lines the rule cannot apply to, why, their path flags (so the reason stays
+# true) and the case of what applies instead (None: nothing is written).
+EXEMPT = {
+    "gcsa_hloc.capture": ("writes nothing: it checks and summarises a scene", {"--scene"}, None),
+    "gcsa_hloc.synthetic": ("reads no input: it generates a scene; its output must not be an "
+                            "existing file", {"--output"}, "synthetic-output-is-a-file"),
+}
+
+
 def test_every_command_line_goes_through_the_one_error_wrapper_and_has_error_cases():
     cases = "".join(p.read_text() for p in Path(__file__).parent.glob("test_errors_*.py"))
     modules = command_line_modules()
@@ -53,3 +105,25 @@ def test_every_command_line_goes_through_the_one_error_wrapper_and_has_error_cas
         function = getattr(importlib.import_module(module), entry)
         assert function.__code__.co_qualname == "command.<locals>.run", f"{module}.{entry}"
         assert f'"{module}"' in cases, f"no error case runs {module}"
+
+
+def test_every_command_line_has_a_case_of_an_output_onto_an_input():
+    """Each command line (each subcommand, where it has some) refuses an output that is an
+    input or lies inside an input folder in a case of its own; the exempt ones read no input
+    or write nothing, as their path flags show."""
+    cases = error_cases()
+    missing = []
+    for module, entry in command_line_modules():
+        ids = [c.id for c in cases if c.module == module]
+        if module in EXEMPT:
+            reason, flags, case = EXEMPT[module]
+            found = path_flags(parser_of(module, entry))
+            assert found == flags, f"{module} {reason}: no longer so, its path flags are {found}"
+            assert case is None or case in ids, f"{module}: no case {case}"
+            continue
+        output_cases = [i for i in ids if OUTPUT_ONTO_INPUT.search(i)]
+        for sub in subparsers(parser_of(module, entry)) or [None]:  # a case per subcommand
+            if not any(sub is None or f"-{sub}-" in i for i in output_cases):
+                missing.append(module if sub is None else f"{module} {sub}")
+    assert missing == [], f"no output-onto-an-input case of {missing}"
+

@@ -41,6 +41,12 @@ def broken_trajectory(sessions):
     path.write_text("\n".join(lines) + "\n")
 
 
+def checkpoint_copy(g, t):
+    """A copy of the GCSA checkpoint under `t` (watched with the rest of `t`)."""
+    shutil.copy(g.checkpoint, t / "gcsa.pt")
+    return t / "gcsa.pt"
+
+
 def on_copy(edit, *extra):
     return lambda g, t: ["--scene_dir", scene_copy(g, t, edit), "--outputs", t / "out",
                          "--no_pictures", *extra]
@@ -88,6 +94,9 @@ CASES = [
     Case("outputs-inside-the-scene", MODULE,
          lambda g, t: on_copy(lambda s: None)(g, t) + ["--outputs", t / "scene" / "outputs"],
          lambda g, t: ["--outputs", "inside the input folder"]),
+    Case("json-output-is-an-input", MODULE,
+         lambda g, t: job(g, t, "--checkpoint", checkpoint_copy(g, t), "--json", t / "gcsa.pt"),
+         lambda g, t: ["--json", t / "gcsa.pt", "is also an input"]),
     Case("num-loc-negative", MODULE, lambda g, t: job(g, t, "--num_loc", "1", "-10"),
          lambda g, t: ["--num_loc"]),
     Case("num-pairs-map-zero", MODULE, lambda g, t: job(g, t, "--num_pairs_map", "0"),

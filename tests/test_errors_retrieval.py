@@ -79,6 +79,12 @@ def scene_copy(g, t) -> Path:
     return t / "scene"
 
 
+def model_copy(g, t) -> Path:
+    """A copy of the run's model under `t` (watched with the rest of `t`)."""
+    shutil.copytree(g.model, t / "model")
+    return t / "model"
+
+
 def image_list(t, names) -> Path:
     path = t / "list.txt"
     path.write_text("".join(f"{n}\n" for n in names))
@@ -186,6 +192,10 @@ CASES = [
          lambda g, t: pairs(g, t, descriptors=copy(t, g.global_feats),
                             output=t / g.global_feats.name),
          lambda g, t: ["--output", t / g.global_feats.name]),
+    Case("pairs-output-inside-an-input", PAIRS,
+         lambda g, t: pairs(g, t, db_prefix=None, db_model=model_copy(g, t),
+                            output=t / "model" / "pairs.txt"),
+         lambda g, t: ["--output", t / "model" / "pairs.txt", "inside the input folder"]),
     Case("scores-is-output", PAIRS,
          lambda g, t: pairs(g, t, scores=t / "pairs.txt"), lambda g, t: ["--scores"]),
     Case("scores-fails-keeps-old-pairs", PAIRS,
@@ -205,7 +215,7 @@ CASES = [
          lambda g, t: ["--scene_dir", edited_scene(g, t, "map", "sensors.txt", zero_focal),
                        "--output", t / "side.h5"],
          lambda g, t: [line_of(g, t, "map", "sensors.txt", "PINHOLE"), "focal"]),
-    Case("side-info-output-onto-the-scene", SIDE,
+    Case("side-info-output-inside-an-input", SIDE,
          lambda g, t: ["--scene_dir", scene_copy(g, t), "--output",
                        t / "scene" / "sessions" / "map" / "images.txt"],
          lambda g, t: ["--output", "inside the input folder", t / "scene"]),

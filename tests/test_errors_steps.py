@@ -92,6 +92,26 @@ def scene_with(t: Path, g, empty_session: str | None = None) -> Path:
     return root
 
 
+def image_folder(t: Path, g) -> Path:
+    """A folder holding a copy of the first map image, under its name (that of list0.txt)."""
+    path = t / "images" / map_names(g)[0]
+    path.parent.mkdir(parents=True)
+    shutil.copy(g.sessions / map_names(g)[0], path)
+    return t / "images"
+
+
+def model_copy(t: Path, g) -> Path:
+    """A copy of the run's model, under `t` (watched with the rest of `t`)."""
+    shutil.copytree(g.model, t / "model")
+    return t / "model"
+
+
+def features_copy(t: Path, g) -> Path:
+    """A copy of the run's features, named `feats` in the export folder `t`."""
+    shutil.copy(g.features, t / "feats.h5")
+    return t / "feats.h5"
+
+
 def model_folder(t: Path, content: bytes) -> Path:
     """A folder with COLMAP model file names holding `content`."""
     (t / "model").mkdir()
@@ -183,6 +203,14 @@ CASES = [
          lambda g, t: feats(g, t, image_dir=undecodable_images(t),
                             image_list=lines(t, "list.txt", ["a.jpg"])),
          lambda g, t: ["a.jpg"]),
+    Case("features-output-inside-an-input", FEATS,
+         lambda g, t: feats(g, t, image_dir=image_folder(t, g),
+                            feature_path=t / "images" / "f.h5"),
+         lambda g, t: ["--feature_path", t / "images" / "f.h5", "inside the input folder"]),
+    Case("features-export-dir-output-inside-an-input", FEATS,
+         lambda g, t: feats(g, t, image_dir=image_folder(t, g), feature_path=None,
+                            export_dir=t / "images" / "feats"),
+         lambda g, t: ["--export_dir", t / "images" / "feats", "inside the input folder"]),
     Case("features-output-is-text", FEATS,
          lambda g, t: feats(g, t, feature_path=bad_file(t, "text")),
          lambda g, t: ["--feature_path", t / "bad-text"]),
@@ -198,6 +226,9 @@ CASES = [
          watch=lambda g, t: [t, g.global_feats]),
     Case("global-output-is-the-input", GLOBAL, lambda g, t: glob(g, t, global_path=g.features),
          lambda g, t: ["--global_path", "input"], watch=lambda g, t: [t, g.features]),
+    Case("global-output-inside-an-input", GLOBAL,
+         lambda g, t: glob(g, t, image_dir=image_folder(t, g), global_path=t / "images" / "g.h5"),
+         lambda g, t: ["--global_path", t / "images" / "g.h5", "inside the input folder"]),
     Case("global-vocabulary-garbage", GLOBAL,
          lambda g, t: glob(g, t, vocabulary=bad_file(t, "garbage")),
          lambda g, t: [t / "bad-garbage"]),
@@ -210,6 +241,9 @@ CASES = [
     Case("matching-pairs-name-unknown-image", MATCH,
          lambda g, t: match(g, t, pairs=text(t, "p.txt", f"{map_names(g)[0]} map/nope.jpg\n")),
          lambda g, t: ["map/nope.jpg", g.features]),
+    Case("matching-output-is-an-input", MATCH,
+         lambda g, t: match(g, t, features="feats", export_dir=t, matches=features_copy(t, g)),
+         lambda g, t: ["--matches", t / "feats.h5", "is also an input"]),
     Case("matching-pairs-empty", MATCH,
          lambda g, t: match(g, t, pairs=bad_file(t, "empty")),
          lambda g, t: [t / "bad-empty"]),
@@ -222,6 +256,12 @@ CASES = [
          lambda g, t: gt(g, t, scene=scene_with(t, g, "query_val_empty"),
                          query_sessions="query_val_empty"),
          lambda g, t: ["query_val_empty"]),
+    Case("gt-output-inside-an-input", GT,
+         lambda g, t: gt(g, t, scene=scene_with(t, g), output=t / "scene" / "labels.npz"),
+         lambda g, t: ["--output", t / "scene" / "labels.npz", "inside the input folder"]),
+    Case("gt-matches-output-inside-an-input", GT,
+         lambda g, t: gt(g, t, scene=scene_with(t, g), matches=t / "scene" / "m.h5"),
+         lambda g, t: ["--matches", t / "scene" / "m.h5", "inside the input folder"]),
     Case("gt-features-lack-images", GT,
          lambda g, t: gt(g, t, features=feature_subset(t, g, map_names(g)[:3])),
          lambda g, t: [t / "feats-subset.h5"]),
@@ -242,6 +282,15 @@ CASES = [
     Case("loc-pairs-not-in-model", LOC,
          lambda g, t: loc(g, t, retrieval=text(t, "p.txt", f"{query_names(g)[0]} map/nope.jpg\n")),
          lambda g, t: ["map/nope.jpg"]),
+    Case("loc-localize-output-inside-an-input", LOC,
+         lambda g, t: loc(g, t, reference_sfm=model_copy(t, g), results=t / "model" / "r.txt"),
+         lambda g, t: ["--results", t / "model" / "r.txt", "inside the input folder"]),
+    Case("loc-triangulate-output-inside-an-input", LOC,
+         lambda g, t: tri(g, t, scene=scene_with(t, g), sfm_dir=t / "scene" / "sfm"),
+         lambda g, t: ["--sfm_dir", t / "scene" / "sfm", "inside the input folder"]),
+    Case("triangulation-output-inside-an-input", TRI,
+         lambda g, t: tri(g, t, scene=scene_with(t, g), sfm_dir=t / "scene" / "sfm")[1:],
+         lambda g, t: ["--sfm_dir", t / "scene" / "sfm", "inside the input folder"]),
     Case("tri-sfm-dir-not-a-model", LOC, lambda g, t: tri(g, t, sfm_dir=non_empty(t)),
          lambda g, t: ["--sfm_dir", t / "mine"]),
     Case("triangulation-sfm-dir-not-a-model", TRI,
@@ -264,6 +313,9 @@ CASES = [
     Case("export-output-holds-the-scene", EXPORT,
          lambda g, t: export(g, t, scene=scene_with(t, g), output=t),
          lambda g, t: ["--output", "holds the scene"]),
+    Case("export-output-inside-an-input", EXPORT,
+         lambda g, t: export(g, t, scene=scene_with(t, g), output=t / "scene" / "hloc"),
+         lambda g, t: ["--output", t / "scene" / "hloc", "inside the input folder"]),
     Case("export-unknown-session", EXPORT, lambda g, t: export(g, t, map_session="mop"),
          lambda g, t: ["--map_session", "mop", "query_val_phone"]),
 ]

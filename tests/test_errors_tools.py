@@ -101,6 +101,22 @@ def hloc_dataset(t):
     return root
 
 
+def compare_summary_as_fit(g, t):
+    """compare_rerankers on a copy of the run's results.json whose summary path
+    (compare/tiny.json beside it) holds the training labels given as --fit."""
+    results = results_json(t, g.results_json.read_text())
+    (t / "run" / "compare").mkdir()
+    shutil.copy(fit(g), t / "run" / "compare" / "tiny.json")
+    return ["--results", results, "--outputs", g.outputs, "--fit", t / "run" / "compare" /
+            "tiny.json", "--train_conf", "tiny"]
+
+
+def scene_copy(g, t):
+    """A copy of the tiny scene under t (a case may write into it only if it is broken)."""
+    shutil.copytree(g.scene, t / "scene")
+    return t / "scene"
+
+
 def hloc(g, t, *extra):
     return ["--dataset", t / "nope", "--outputs", t / "out", "--matcher", "mnn", *extra]
 
@@ -166,6 +182,8 @@ CASES = [
     Case("compare-results-folder", COMPARE,
          lambda g, t: ["--results", bad_file(t, "folder"), "--train_conf", "tiny"],
          lambda g, t: ["--results", t / "bad-folder"]),
+    Case("compare-output-is-an-input", COMPARE, compare_summary_as_fit,
+         lambda g, t: ["--results", t / "run" / "compare" / "tiny.json"]),
     Case("compare-fit-garbage", COMPARE,
          lambda g, t: ["--results", g.results_json, "--fit", bad_file(t, "garbage", fit(g)),
                        "--train_conf", "tiny"],
@@ -175,8 +193,18 @@ CASES = [
     Case("viz-labels-garbage", VIZ,
          lambda g, t: examples(g, t, "--labels", bad_file(t, "garbage", g.labels_val)),
          lambda g, t: ["--labels", t / "bad-garbage.npz"]),
-    Case("viz-output-is-an-input", VIZ, lambda g, t: examples(g, t, "--output", g.query_pairs),
+    Case("viz-examples-output-is-an-input", VIZ,
+         lambda g, t: examples(g, t, "--output", g.query_pairs),
          lambda g, t: ["--output", g.query_pairs], watch=lambda g, t: [t, g.query_pairs]),
+    Case("viz-matches-output-inside-an-input", VIZ,
+         lambda g, t: ["matches", "--scene", g.scene, "--results", g.localization,
+                       "--reference_sfm", g.model, "--pairs", g.query_pairs, "--features",
+                       g.features, "--matches", g.matches, "--output", g.model / "m.png"],
+         lambda g, t: ["--output", g.model / "m.png", g.model], watch=lambda g, t: [t, g.model]),
+    Case("viz-floormap-output-inside-an-input", VIZ,
+         lambda g, t: ["floormap", "--scene", g.scene, "--results", g.localization,
+                       "--output", g.sessions / "floor.png"],
+         lambda g, t: ["--output", g.sessions / "floor.png"], watch=lambda g, t: [t, g.scene]),
     Case("viz-unknown-session", VIZ, lambda g, t: examples(g, t, "--queries", "query_val_ipad"),
          lambda g, t: ["--queries", "query_val_ipad"]),
     Case("viz-results-emptied", VIZ,
@@ -197,6 +225,9 @@ CASES = [
          lambda g, t: ["--dataset", t / "nope"]),
     Case("hloc-dataset-without-model", HLOC, lambda g, t: hloc(g, t, "--dataset", hloc_dataset(t)),
          lambda g, t: ["--dataset", t / "dataset" / "reference_model"]),
+    Case("hloc-output-inside-an-input", HLOC,
+         lambda g, t: hloc(g, t, "--dataset", hloc_dataset(t), "--outputs", t / "dataset" / "o"),
+         lambda g, t: ["--outputs", t / "dataset" / "o", t / "dataset"]),
     Case("hloc-zero-num-loc", HLOC, lambda g, t: hloc(g, t, "--num_loc", "0"),
          lambda g, t: ["--num_loc"]),
     Case("hloc-checkpoint-truncated", HLOC,
@@ -212,6 +243,11 @@ CASES = [
     Case("spread-output-is-an-input", SPREAD,
          lambda g, t: [g.results_json, g.results_json, "--output", g.results_json],
          lambda g, t: ["--output", g.results_json], watch=lambda g, t: [t, g.results_json.parent]),
+    Case("spread-seeds-output-inside-an-input", SPREAD,
+         lambda g, t: ["--seeds", "0", "1", "--output", scene_copy(g, t) / "spread.json", "--",
+                       "--scene_dir", t / "scene", "--outputs", t / "out", "--reranker", "none",
+                       "--train_conf", "tiny"],
+         lambda g, t: ["--output", t / "scene" / "spread.json", t / "scene"]),
 ]
 
 
