@@ -18,6 +18,8 @@ import sys
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence, TypeVar
 
+from tqdm import tqdm
+
 logger = logging.getLogger(__name__.split(".")[0])
 
 T = TypeVar("T")
@@ -68,6 +70,14 @@ def is_user_error(err: BaseException) -> bool:
         isinstance(err, OSError) and err.errno in ENVIRONMENT_ERRNOS)
 
 
+def close_progress_bars() -> None:
+    """End the progress bars still open, so that the error's line starts a line of its own.
+    A bar stays open when it is stopped between its first print and its first item: its
+    loop has not started, so nothing closes it."""
+    for bar in list(getattr(tqdm, "_instances", ())):
+        bar.close()
+
+
 def command(main: Callable[..., T]) -> Callable[..., T]:
     """Wrap a CLI entry point: a user error exits 1 with one `error: ...` line on stderr,
     Ctrl-C exits 130 with one line saying that a re-run resumes. Bugs keep their traceback.
@@ -79,12 +89,14 @@ def command(main: Callable[..., T]) -> Callable[..., T]:
         try:
             return main(*args, **kwargs)
         except KeyboardInterrupt:
+            close_progress_bars()
             print(INTERRUPTED, file=sys.stderr)
             raise SystemExit(EXIT_INTERRUPTED) from None
         except Exception as err:  # noqa: BLE001 - re-raised unless it is the user's
             if not is_user_error(err):
                 raise
             logger.debug("Stopped by a user error.", exc_info=True)
+            close_progress_bars()
             raise SystemExit(f"error: {message(err)}") from err
 
     return run

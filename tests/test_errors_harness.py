@@ -3,12 +3,15 @@ every command line has error cases, among them one of an output onto an input.""
 import argparse
 import importlib
 import re
+import sys
 from pathlib import Path
 from unittest import mock
 
 import pytest
+from tqdm import tqdm
 
 from clitest import Case, Tree, assert_fails_cleanly, check, run_cli
+from gcsa_hloc.errors import UserError, command
 
 
 def test_a_traceback_is_not_a_clean_failure():
@@ -127,3 +130,25 @@ def test_every_command_line_has_a_case_of_an_output_onto_an_input():
                 missing.append(module if sub is None else f"{module} {sub}")
     assert missing == [], f"no output-onto-an-input case of {missing}"
 
+
+
+@pytest.mark.parametrize("stop", [KeyboardInterrupt, UserError("the bad thing")], ids=repr)
+def test_the_error_line_starts_its_own_line_after_an_open_progress_bar(stop, capsys):
+    """Ctrl-C or an error after a bar's first print and before its first item: its loop has
+    not started, so nothing closed the bar, and the message went on the bar's line (seen
+    once in 26 Ctrl-C runs: `render:   0%|...| 0/467 [00:00<?, ?it/s]interrupted: ...`)."""
+    bars = []
+
+    @command
+    def job():
+        bars.append(tqdm(range(5), desc="work"))  # kept open, as the traceback keeps it
+        raise stop
+
+    with pytest.raises(SystemExit) as exit_:
+        job()
+    if isinstance(exit_.value.code, str):  # python prints it on the way out
+        print(exit_.value.code, file=sys.stderr)
+    err = capsys.readouterr().err
+    assert err.startswith("\rwork:   0%"), err
+    assert err.replace("\r", "\n").splitlines()[-1].startswith(
+        "interrupted:" if stop is KeyboardInterrupt else "error: the bad thing"), err
