@@ -72,10 +72,15 @@ def is_user_error(err: BaseException) -> bool:
 
 def close_progress_bars() -> None:
     """End the progress bars still open, so that the error's line starts a line of its own.
-    A bar stays open when it is stopped between its first print and its first item: its
-    loop has not started, so nothing closes it."""
+    A bar stays open when stopped before its loop started; one stopped while it printed its
+    first line cannot close itself (tqdm's close needs the start time set after that print),
+    so its line is ended here."""
     for bar in list(getattr(tqdm, "_instances", ())):
-        bar.close()
+        half_built = not hasattr(bar, "last_print_t") and not getattr(bar, "disable", True)
+        if hasattr(bar, "pos"):
+            bar.close()  # also frees its position; a half-built one ends no line
+        if half_built and getattr(bar, "fp", None) is not None:
+            bar.fp.write("\n")
 
 
 def command(main: Callable[..., T]) -> Callable[..., T]:

@@ -132,16 +132,27 @@ def test_every_command_line_has_a_case_of_an_output_onto_an_input():
 
 
 
+
 @pytest.mark.parametrize("stop", [KeyboardInterrupt, UserError("the bad thing")], ids=repr)
-def test_the_error_line_starts_its_own_line_after_an_open_progress_bar(stop, capsys):
-    """Ctrl-C or an error after a bar's first print and before its first item: its loop has
-    not started, so nothing closed the bar, and the message went on the bar's line (seen
-    once in 26 Ctrl-C runs: `render:   0%|...| 0/467 [00:00<?, ?it/s]interrupted: ...`)."""
+@pytest.mark.parametrize("when", ["before the first item", "while printing the first line"])
+def test_the_error_line_starts_its_own_line_after_an_open_progress_bar(stop, when, capsys,
+                                                                        monkeypatch):
+    """Ctrl-C or an error after a bar's first print: nothing had closed the bar, and the
+    message went on its line (the Ctrl-C rendering test, 12 times in 30 under load:
+    `render:   0%|...| 0/467 [00:00<?, ?it/s]interrupted: ...`). Ctrl-C lands mostly right
+    after the first print, still inside the bar's constructor."""
     bars = []
+    if when == "while printing the first line":
+        refresh = tqdm.refresh
+
+        def refresh_then_stop(self, *args, **kwargs):
+            refresh(self, *args, **kwargs)
+            raise stop
+        monkeypatch.setattr(tqdm, "refresh", refresh_then_stop)
 
     @command
     def job():
-        bars.append(tqdm(range(5), desc="work"))  # kept open, as the traceback keeps it
+        bars.append(tqdm(range(5), desc="work"))  # kept open, as a traceback keeps it
         raise stop
 
     with pytest.raises(SystemExit) as exit_:
