@@ -527,20 +527,19 @@ def place_block(centres: np.ndarray, fraction: float, gap: float, seed: int
 
 
 def split_labels(labels: Path, fit: Path, select: Path, select_fraction: float, seed: int,
-                 centres: Mapping[str, np.ndarray] | None = None, gap: float = 0.0
+                 held: Collection[str] | None = None, dropped: Collection[str] = ()
                  ) -> tuple[Path, Path]:
     """Split a labels .npz by query into a training part and a model-selection part
-    (`select_fraction` of the queries, drawn with `seed`). With the query camera `centres`
-    (name -> xyz) the selected part is a place (`place_block`) and `gap` of the queries on
-    either side of it go to neither part."""
+    (`select_fraction` of the queries, drawn with `seed`). Given `held` query names (a place:
+    `place_block`), the selected part is those queries, and those of `dropped` go to neither."""
     with np.load(labels) as data:
         arrays = {k: data[k] for k in data.files}
-    num = len(arrays["query_names"])
-    chosen, dropped = np.zeros(num, bool), np.zeros(num, bool)
-    if centres is not None:
-        xyz = np.stack([np.asarray(centres[str(q)], np.float64) for q in arrays["query_names"]])
-        chosen, dropped = place_block(xyz, select_fraction, gap, seed)
+    names = [str(q) for q in arrays["query_names"]]
+    num = len(names)
+    if held is not None:
+        chosen, dropped = np.isin(names, list(held)), np.isin(names, list(dropped))
     else:
+        chosen, dropped = np.zeros(num, bool), np.zeros(num, bool)
         count = max(1, int(round(select_fraction * num)))
         chosen[np.random.default_rng(seed).choice(num, count, replace=False)] = True
     for path, rows in ((fit, ~chosen & ~dropped), (select, chosen)):

@@ -163,15 +163,15 @@ def main(
     if not labels.done:
         centres = {n: T[:3, 3] for n, T in poses.items()}
         queries = ground_truth.model_queries(names, max_queries, seed)
-        held, _ = ground_truth.place_block(np.stack([centres[n] for n in queries]),
-                                           TEST_FRACTION, TEST_GAP, seed)
+        held, dropped = ground_truth.place_block(np.stack([centres[n] for n in queries]),
+                                                 TEST_FRACTION, TEST_GAP, seed)
+        held_out = [q for q, h in zip(queries, held) if h]
         ground_truth.main_from_model(reference_sfm, global_descriptors, features,
                                      labels / "labels.npz", num_candidates, max_queries, matcher,
-                                     matches, seed, exclude_frames,
-                                     isolated=[q for q, h in zip(queries, held) if h])
+                                     matches, seed, exclude_frames, isolated=held_out)
         ground_truth.split_labels(labels / "labels.npz", labels / "labels-rest.npz",
-                                  labels / "labels-test.npz", TEST_FRACTION, seed,
-                                  centres=centres, gap=TEST_GAP)
+                                  labels / "labels-test.npz", TEST_FRACTION, seed, held=held_out,
+                                  dropped=[q for q, d in zip(queries, dropped) if d])
         ground_truth.split_labels(labels / "labels-rest.npz", labels / "labels-fit.npz",
                                   labels / "labels-select.npz",
                                   SELECT_FRACTION, seed)
