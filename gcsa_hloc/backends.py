@@ -17,6 +17,9 @@ import torch
 from .errors import UnknownNameError, UserError
 
 DEVICE_TYPES = ("cpu", "cuda")  # what a step can run on
+# A conf name of ours always means our conf; hloc's conf of a name we define too (aliked-n16,
+# disk, aliked+lightglue, disk+lightglue) is hloc:<name>, so that a name means one conf.
+HLOC_PREFIX = "hloc:"
 
 
 def resolve_device(name: str | torch.device | None = None, flag: str = "--device"
@@ -74,10 +77,32 @@ def check_known_conf(conf: str | dict, ours: Mapping[str, dict], hloc_name: str,
     if (conf in ours) if isinstance(conf, str) else is_ours(conf):
         return
     hloc = hloc_module(hloc_name)
-    if hloc is not None and (not isinstance(conf, str) or conf in hloc.confs):
+    if hloc is not None and (not isinstance(conf, str)
+                             or conf.removeprefix(HLOC_PREFIX) in hloc.confs):
         return
     label = conf if isinstance(conf, str) else conf.get("model", {}).get("name", conf)
-    theirs = (f"; hloc's: {sorted(hloc.confs)}" if hloc is not None
+    theirs = (f"; hloc's: {hloc_names(ours, hloc_name)}" if hloc is not None
               else " (hloc's confs need hloc, which is not importable)")
     raise UnknownNameError(f"{flag + ': ' if flag else ''}unknown {what} conf {label!r}; "
                            f"known: {sorted(ours)}{theirs}.")
+
+
+def hloc_names(ours: Mapping[str, dict], hloc_name: str,
+               keep: Callable[[dict], bool] = lambda c: True) -> list[str]:
+    """The names of hloc's confs in `hloc.<hloc_name>` that `keep` (none without hloc), those
+    we define too as hloc:<name> (`HLOC_PREFIX`)."""
+    hloc = hloc_module(hloc_name)
+    return [] if hloc is None else [HLOC_PREFIX + n if n in ours else n
+                                    for n, c in hloc.confs.items() if keep(c)]
+
+
+def resolve_conf(conf: str | dict, ours: Mapping[str, dict], hloc_name: str,
+                 is_ours: Callable[[dict], bool] = lambda c: True) -> tuple[dict, bool]:
+    """(conf dict, whether hloc runs it) of a conf already checked by `check_known_conf`: a
+    name of `ours` is ours, any other name hloc's (hloc:<name> too), a dict hloc's unless
+    `is_ours`."""
+    if not isinstance(conf, str):
+        return conf, not is_ours(conf)
+    if conf in ours:
+        return ours[conf], False
+    return hloc_module(hloc_name).confs[conf.removeprefix(HLOC_PREFIX)], True

@@ -16,7 +16,9 @@ evaluates poses instead: an hloc results file against ground truth in the same f
 `queries/queries_gt.txt` of `gcsa_hloc.hloc_export`). A results file without any pose is
 refused there (an empty file is what a hand-emptied or truncated file looks like; were it a
 run that localized nothing, every recall would be 0), and so is one that names none of the
-ground-truth images.
+ground-truth images. Result names are matched to ground-truth names one to one by their last
+path components (`match_names`: hloc's localize_sfm writes basenames or camera/basename); an
+estimate matching none or several is counted and logged, never scored silently.
 """
 from __future__ import annotations
 
@@ -144,6 +146,39 @@ def pose_errors(
         rot[has] = rotation_error_deg(T_est[:, :3, :3], T_gt[:, :3, :3])
         trans[has] = np.linalg.norm(T_est[:, :3, 3] - T_gt[:, :3, 3], axis=-1)
     return rot, trans
+
+
+def match_names(est: Mapping[str, np.ndarray], names: Sequence[str], what: str
+                ) -> dict[str, np.ndarray]:
+    """{name of `names`: estimate}, one to one: an estimate's name is one of `names` or the
+    end (last path components) of exactly one, since hloc's localize_sfm writes basenames, or
+    camera/basename with `prepend_camera_name`. Estimates matching no name or several, and
+    names claimed by several estimates, are counted and logged (naming `what`), not scored."""
+    ends: dict[str, list[str]] = {}
+    for n in names:
+        parts = n.split("/")
+        for k in range(1, len(parts) + 1):
+            ends.setdefault("/".join(parts[-k:]), []).append(n)
+    claims: dict[str, list[str]] = {}
+    unmatched, ambiguous = [], []
+    for name in est:
+        full = ends.get(name, [])
+        if len(full) == 1:
+            claims.setdefault(full[0], []).append(name)
+        else:
+            (ambiguous if full else unmatched).append(name)
+    shared = {n: c for n, c in claims.items() if len(c) > 1}
+    if unmatched:
+        logger.warning("%s: %d estimate(s) match no ground-truth name, e.g. %s; not scored.",
+                       what, len(unmatched), unmatched[:3])
+    if ambiguous:
+        logger.warning("%s: %d estimate(s) match several ground-truth names, e.g. %s -> %s "
+                       "(hloc's localize_sfm without prepend_camera_name writes basenames); "
+                       "not scored.", what, len(ambiguous), ambiguous[0], ends[ambiguous[0]])
+    if shared:
+        logger.warning("%s: %d ground-truth name(s) claimed by several estimates, e.g. %s <- %s;"
+                       " not scored.", what, len(shared), *next(iter(shared.items())))
+    return {n: est[c[0]] for n, c in claims.items() if len(c) == 1}
 
 
 def pose_successes(
@@ -317,14 +352,18 @@ def evaluate_poses(results: Path, poses_gt: Path, output: Path | None = None) ->
         raise UserError(f"The results file {results} holds no pose at all (an empty file): "
                         "nothing to evaluate (had no query been localized, every recall would "
                         "be 0).")
-    known = [n for n in est if n in gt]
-    if not known:
+    matched = match_names(est, list(gt), str(results))
+    if not matched:
         raise UnknownNameError(f"The results file {results} names none of the {len(gt)} "
-                               f"images of the ground truth {poses_gt}, e.g. {list(est)[:3]}")
-    recall = pose_recall(*pose_errors(est, gt))
+                               f"images of the ground truth {poses_gt} (not even by their "
+                               f"last components), e.g. {list(est)[:3]}")
+    recall = pose_recall(*pose_errors(matched, gt))
     summary = {"results": str(results), "ground_truth": str(poses_gt), "num_queries": len(gt),
-               "num_estimated": len(known), "recall": recall}
-    print(f"{len(known)} of {len(gt)} queries estimated; recall " + ", ".join(
+               "num_estimated": len(matched), "num_not_scored": len(est) - len(matched),
+               "recall": recall}
+    print(f"{len(matched)} of {len(gt)} queries estimated"
+          + (f" ({len(est) - len(matched)} estimates not scored: see the warnings)"
+             if len(est) > len(matched) else "") + "; recall " + ", ".join(
         f"({deg:g}deg, {m:g}m): {100 * recall[name]:.1f}%"
         for name, (deg, m) in POSE_THRESHOLDS.items()))
     if output is not None:

@@ -4,7 +4,11 @@ The file layout is hloc's exactly (shared/spec/hloc-interface.md §2): one group
 with `keypoints` (N, 2) at original resolution in hloc's pixel convention (top-left pixel centre
 at (0, 0)), `descriptors` (D, N), `keypoint_scores` (N,), `image_size` int64 (W, H) and the
 `uncertainty` attribute on `keypoints`. Confs are small dicts as in hloc; where hloc is
-importable, its own extractor confs (e.g. `superpoint_aachen`) are run by hloc itself.
+importable, its own extractor confs (e.g. `superpoint_aachen`, `sift`) are run by hloc itself.
+A name of ours means our conf whether or not hloc is installed: hloc's confs of the names we
+define too are `hloc:aliked-n16` (no keypoint cap, resize_max 1024, float16 keypoints) and
+`hloc:disk`, while our `aliked-n16` caps at 512 keypoints at full size, keypoints in float32,
+into `feats-aliked-n16-k512.h5`.
 
 Images are never up-sampled: `resize_max=None` keeps the original size, and a `resize_max`
 only shrinks larger images (cv2 area interpolation, as hloc). Measured on 2 CPU cores, batching
@@ -27,7 +31,8 @@ import torch
 from tqdm import tqdm
 
 from . import logger
-from .backends import check_known_conf, hloc_module, lightglue_module, resolve_device
+from .backends import (check_known_conf, hloc_module, hloc_names, lightglue_module,
+                       resolve_conf, resolve_device)
 from .distributed import h5_share, init_distributed, on_first_rank, rank_note
 from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, command,
                      existing_dir, existing_file, output_dir, positive)
@@ -81,6 +86,19 @@ def check_conf(conf: str | dict, flag: str | None = None) -> None:
     """Refuse a local feature conf that is neither ours nor hloc's (where hloc is importable);
     the UnknownNameError names `flag` (if given) and the known confs. Builds no model."""
     check_known_conf(conf, confs, "extract_features", "local feature", flag, is_ours)
+
+
+def resolve(conf: str | dict) -> tuple[dict, bool]:
+    """(conf dict, whether hloc runs it) of a local feature conf name or dict (`check_conf`)."""
+    check_conf(conf)
+    return resolve_conf(conf, confs, "extract_features", is_ours)
+
+
+def names() -> list[str]:
+    """Every local feature conf name: ours, then hloc's where importable (its global
+    descriptors left out, `hloc:<name>` for the names we define too)."""
+    return [*confs, *hloc_names(confs, "extract_features",
+                                lambda c: not c["output"].startswith("global-feats"))]
 
 
 def build_extractor(model_conf: dict, device: torch.device) -> torch.nn.Module:
@@ -177,14 +195,12 @@ def check_images(image_dir: Path, names: Sequence[str]) -> None:
                                    "can be decoded.")
 
 
-def _run_hloc(conf: str | dict, image_dir, export_dir, as_half, image_list, feature_path,
+def _run_hloc(conf: dict, image_dir, export_dir, as_half, image_list, feature_path,
               overwrite) -> Path:
-    """Delegate a conf we do not implement (checked by `check_conf`) to hloc.extract_features."""
+    """Delegate an hloc conf (`resolve`) to hloc.extract_features."""
     hloc = hloc_module("extract_features")
-    label = conf if isinstance(conf, str) else conf.get("model", {}).get("name")
-    if isinstance(conf, str):
-        conf = hloc.confs[conf]
-    logger.info("Running hloc.extract_features for conf %s.", label)
+    logger.info("Running hloc's extract_features with hloc's conf %s (%s).",
+                conf.get("model", {}).get("name"), conf.get("output"))
     return Path(hloc.main(conf, Path(image_dir), export_dir, as_half=as_half,
                           image_list=image_list, feature_path=feature_path, overwrite=overwrite))
 
@@ -208,11 +224,9 @@ def main(
     `resolve_device`, `check_images`). Under torchrun each rank extracts a share of the
     images missing from the file (`distributed.h5_share`); hloc's confs run on rank 0 only.
     """
-    check_conf(conf)
+    conf, theirs = resolve(conf)
     d = init_distributed(device)
-    if isinstance(conf, str) and conf in confs:
-        conf = confs[conf]
-    if not is_ours(conf):
+    if theirs:
         return on_first_rank(d, lambda: _run_hloc(conf, image_dir, export_dir, as_half,
                                                   image_list, feature_path, overwrite))
     image_dir = Path(image_dir)
@@ -230,8 +244,8 @@ def main(
             logger.info("All %d images already in %s.", len(names), feature_path)
             return feature_path
         check_images(image_dir, share.pending)
-        logger.info("Extracting %s features of %d images into %s%s.", conf["model"]["name"],
-                    len(share.items), feature_path, rank_note(d, share))
+        logger.info("Extracting %s features (gcsa_hloc's conf) of %d images into %s%s.",
+                    conf["model"]["name"], len(share.items), feature_path, rank_note(d, share))
         model = build_extractor(conf["model"], d.device) if share.items else None
         extracted = spread_items(lambda n: extract_image(model, read_image(image_dir / n, n), conf),
                                  share.items, d.device)
@@ -254,7 +268,9 @@ def cli(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("--image_dir", type=Path, required=True)
     parser.add_argument("--export_dir", type=Path)
     parser.add_argument("--conf", default=DEFAULT_CONF,
-                        help=f"one of {sorted(confs)} (or an hloc conf name if hloc is installed)")
+                        help=f"ours: {sorted(confs)}; hloc's: "
+                             f"{hloc_names(confs, 'extract_features') or 'need hloc'} "
+                             "(hloc:NAME is hloc's conf of a name we define too)")
     parser.add_argument("--as_half", action="store_true")
     parser.add_argument("--image_list", type=Path)
     parser.add_argument("--feature_path", type=Path)

@@ -27,7 +27,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from . import logger
-from .backends import check_known_conf, hloc_module, resolve_device
+from .backends import check_known_conf, hloc_module, resolve_conf, resolve_device
 from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, command,
                      existing_dir, existing_file, output_dir, output_file, positive)
 from .io import (H5Appender, atomic_path, check_h5_output, list_h5_names, opened_h5, output_path,
@@ -52,8 +52,12 @@ DEFAULT_FIT_PREFIX = "map/"  # LaMAR map session
 def check_conf(conf: str | dict, flag: str | None = None) -> None:
     """Refuse a global descriptor conf that is neither ours nor hloc's (where hloc is
     importable); the UnknownNameError names `flag` (if given) and the known confs."""
-    check_known_conf(conf, confs, "extract_features", "global descriptor", flag,
-                     lambda c: "num_clusters" in c)
+    check_known_conf(conf, confs, "extract_features", "global descriptor", flag, is_ours)
+
+
+def is_ours(conf: dict) -> bool:
+    """Whether a global descriptor conf dict is run here (VLAD), not by hloc."""
+    return "num_clusters" in conf
 
 
 def vocabulary_path(global_path: Path) -> Path:
@@ -203,14 +207,12 @@ def main(
     """
     check_conf(conf)
     dev = resolve_device(device)
-    if isinstance(conf, str) and conf in confs:
-        conf = confs[conf]
-    if isinstance(conf, str) or "num_clusters" not in conf:
+    conf, theirs = resolve_conf(conf, confs, "extract_features", is_ours)
+    if theirs:
         hloc = hloc_module("extract_features")
         if image_dir is None:
             raise UserError("hloc's global extractors need image_dir.")
-        hconf = hloc.confs[conf] if isinstance(conf, str) else conf
-        return Path(hloc.main(hconf, Path(image_dir), export_dir, as_half=as_half,
+        return Path(hloc.main(conf, Path(image_dir), export_dir, as_half=as_half,
                               image_list=image_list, feature_path=global_path,
                               overwrite=overwrite))
     if features is None or not Path(features).exists():

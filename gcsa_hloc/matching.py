@@ -14,7 +14,9 @@ Matchers:
 - `mnn`: mutual nearest neighbours of the (cosine) descriptor similarities with a ratio test
   and a minimum similarity, batched over pairs in torch; ~100x faster than LightGlue on CPU,
   meant for labelling many candidate pairs (ground_truth.py).
-Where hloc is importable, its matcher confs (e.g. `superglue`) are delegated to hloc.
+Where hloc is importable, its matcher confs (e.g. `superglue`, `NN-mutual`) are delegated to
+hloc. A name of ours means our conf whether or not hloc is installed (`mnn` always works): hloc's
+confs of the names we define too are `hloc:aliked+lightglue` and `hloc:disk+lightglue`.
 
 Both matchers run on `device` (`--device`; default CUDA when available). Under torchrun each
 rank matches its share of the pending pairs (whole mnn batches, so results equal one
@@ -33,7 +35,8 @@ import torch
 from tqdm import tqdm
 
 from . import logger
-from .backends import check_known_conf, hloc_module, lightglue_module, resolve_device
+from .backends import (check_known_conf, hloc_module, hloc_names, lightglue_module,
+                       resolve_conf, resolve_device)
 from .distributed import h5_share, init_distributed, on_first_rank, rank_note
 from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, command,
                      existing_file, output_dir)
@@ -75,8 +78,24 @@ MATCHERS = ("lightglue", "mnn")
 def check_conf(conf: str | dict, flag: str | None = None) -> None:
     """Refuse a matcher conf that is neither ours nor hloc's (where hloc is importable); the
     UnknownNameError names `flag` (if given) and the known confs. Builds no model."""
-    check_known_conf(conf, confs, "match_features", "matcher", flag,
-                     lambda c: c.get("model", {}).get("name") in MATCHERS)
+    check_known_conf(conf, confs, "match_features", "matcher", flag, is_ours)
+
+
+def is_ours(conf: dict) -> bool:
+    """Whether a matcher conf dict is run here (not by hloc)."""
+    return conf.get("model", {}).get("name") in MATCHERS
+
+
+def resolve(conf: str | dict) -> tuple[dict, bool]:
+    """(conf dict, whether hloc runs it) of a matcher conf name or dict (`check_conf`)."""
+    check_conf(conf)
+    return resolve_conf(conf, confs, "match_features", is_ours)
+
+
+def names() -> list[str]:
+    """Every matcher conf name: ours, then hloc's where importable (`hloc:<name>` for the
+    names we define too)."""
+    return [*confs, *hloc_names(confs, "match_features")]
 
 
 class FeatureCache:
@@ -263,14 +282,13 @@ def main(
     rank matches a share of the pending pairs (`distributed.h5_share`); hloc's confs run on
     rank 0 only.
     """
-    check_conf(conf)
+    conf, theirs = resolve(conf)
     d = init_distributed(device)
-    if isinstance(conf, str) and conf in confs:
-        conf = confs[conf]
-    if isinstance(conf, str) or conf.get("model", {}).get("name") not in MATCHERS:
+    if theirs:
         hloc = hloc_module("match_features")
-        hconf = hloc.confs[conf] if isinstance(conf, str) else conf
-        return on_first_rank(d, lambda: Path(hloc.main(hconf, Path(pairs), features, export_dir,
+        logger.info("Running hloc's match_features with hloc's conf %s (%s).",
+                    conf.get("model", {}).get("name"), conf.get("output"))
+        return on_first_rank(d, lambda: Path(hloc.main(conf, Path(pairs), features, export_dir,
                                                        matches, features_ref, overwrite)))
     pairs = Path(pairs)
     if not (isinstance(features, Path) or Path(features).exists()):
@@ -298,8 +316,8 @@ def main(
         if not share.pending:
             logger.info("All %d pairs already in %s.", len(all_pairs), matches)
             return matches
-        logger.info("Matching %d pairs with %s into %s%s.", len(share.items), model["name"],
-                    matches, rank_note(d, share))
+        logger.info("Matching %d pairs with %s (gcsa_hloc's conf) into %s%s.",
+                    len(share.items), model["name"], matches, rank_note(d, share))
         paths = [features] if features_ref == features else [features, features_ref]
         with FeatureCache(paths) as cache:
             for a, b, m0, s0 in _iter_matches(conf, share.items, cache, len(paths) - 1,
@@ -321,7 +339,9 @@ def cli(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("--matches", type=Path)
     parser.add_argument("--features_ref", type=Path)
     parser.add_argument("--conf", default=DEFAULT_CONF,
-                        help=f"one of {sorted(confs)} (or an hloc conf name if hloc is installed)")
+                        help=f"ours: {sorted(confs)}; hloc's: "
+                             f"{hloc_names(confs, 'match_features') or 'need hloc'} "
+                             "(hloc:NAME is hloc's conf of a name we define too)")
     parser.add_argument("--overwrite", action="store_true")
     parser.add_argument("--device", help="cpu, cuda or cuda:N (default: cuda if available)")
     args = parser.parse_args(argv)

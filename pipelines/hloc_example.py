@@ -7,8 +7,13 @@ covisibility of its SIFT model, which a reference model without points lacks).
 The only change from the hloc original is the localization pair generation
 (`pairs_from_retrieval.main(...)` -> `pairs_from_gcsa.main(..., reranker="gcsa", ...)`), plus
 training GCSA on the reference model first (`pipelines.train_from_sfm`). When `hloc` is
-importable its own `extract_features`, `match_features`, `triangulation`, `localize_sfm` and
-`pairs_from_retrieval` run; otherwise ours, with the same signatures (`gcsa_hloc.hloc_compat`).
+importable its own `triangulation`, `localize_sfm` (writing camera/basename, which the recall
+table maps to the full names) and `pairs_from_retrieval` run; otherwise ours, with the same
+signatures (`gcsa_hloc.hloc_compat`). Features and matches go through `gcsa_hloc.features` and
+`gcsa_hloc.matching`, so that a conf name means one conf in both cases: ours (e.g. `aliked-n16`,
+`mnn`) always, hloc's other local-feature and matcher confs (e.g. `superpoint_aachen`,
+`superglue`) by hloc's own extract_features / match_features, and hloc's conf of a name we
+define too as `hloc:<name>` (e.g. `hloc:aliked-n16`).
 Global descriptors are our offline VLAD (hloc's NetVLAD would download weights). Outputs are cached as hloc does:
 features and matches skip what is stored, the triangulated model is built once.
 
@@ -29,9 +34,8 @@ from gcsa_hloc import (features, global_features, logger, matching, pairs_from_g
                        train_conf)
 from gcsa_hloc.errors import (MissingInputError, UserError, about, command, existing_dir,
                               existing_file, output_dir, positive)
-from gcsa_hloc.evaluate import POSE_THRESHOLDS, pose_errors, pose_recall
-from gcsa_hloc.hloc_compat import (extract_features, localize_sfm, match_features,
-                                   pairs_from_retrieval, triangulation)
+from gcsa_hloc.evaluate import POSE_THRESHOLDS, match_names, pose_errors, pose_recall
+from gcsa_hloc.hloc_compat import localize_sfm, pairs_from_retrieval, triangulation
 from gcsa_hloc.hloc_export import QUERY_GT, QUERY_LIST, REFERENCE
 from gcsa_hloc.triangulation import quiet_colmap
 from gcsa_hloc.io import read_image_list, read_model, read_results, write_top_pairs
@@ -44,26 +48,9 @@ COLUMNS = (Column("re-ranker", 14, "<"), Column("session", 22, "<"), Column("#q"
            *(Column(f"({deg:g}°, {m:g}m)", 14) for deg, m in POSE_THRESHOLDS.values()))
 
 
-def estimates_by_name(results: Path, names: Sequence[str]) -> dict:
-    """{query name: cam_to_world} of a results file; hloc's localize_sfm writes basenames (or
-    camera/basename), which are mapped back to the full names they uniquely end with."""
-    poses = read_results(results)
-    suffix = {}
-    for n in names:
-        parts = n.split("/")
-        for k in (1, 2):
-            suffix.setdefault("/".join(parts[-k:]), []).append(n)
-    out = {}
-    for name, pose in poses.items():
-        full = [name] if name in names else suffix.get(name, [])
-        if len(full) == 1:
-            out[full[0]] = pose
-    return out
-
-
 def recall_table(results: Path, gt: dict, label: str) -> dict:
     """Pose recall per query session (first name component) at LaMAR's thresholds."""
-    est = estimates_by_name(results, list(gt))
+    est = match_names(read_results(results), list(gt), str(results))
     table = {}
     for session in sorted({n.split("/")[0] for n in gt}):
         sub = {n: T for n, T in gt.items() if n.split("/")[0] == session}
@@ -81,9 +68,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--reranker", nargs="+", default=["gcsa"], choices=["none", "gcsa"])
     parser.add_argument("--checkpoint", type=Path, help="GCSA checkpoint (skips training)")
     parser.add_argument("--local_features", default=features.DEFAULT_CONF,
-                        choices=sorted(extract_features.confs))
-    parser.add_argument("--matcher", default=matching.DEFAULT_CONF,
-                        choices=sorted(match_features.confs))
+                        choices=features.names(),
+                        help="local feature conf: ours, or hloc's where installed (hloc:NAME: "
+                             "hloc's conf of a name we define too)")
+    parser.add_argument("--matcher", default=matching.DEFAULT_CONF, choices=matching.names(),
+                        help="matcher conf: ours (mnn always), or hloc's where installed "
+                             "(hloc:NAME as for --local_features)")
     parser.add_argument("--label_matcher",
                         help="matcher of the GCSA labels (default: LightGlue on CUDA, else mnn)")
     parser.add_argument("--train_conf", choices=sorted(train_conf.CONFS),
@@ -143,13 +133,12 @@ def run(args: argparse.Namespace) -> dict:
     queries = dataset / QUERY_LIST
     outputs.mkdir(parents=True, exist_ok=True)
     quiet_colmap()
-    feature_conf = extract_features.confs[args.local_features]
-    matcher_conf = match_features.confs[args.matcher]
+    feature_conf, _ = features.resolve(args.local_features)  # its output name
     num_loc = sorted(set(args.num_loc))
     sfm_pairs = outputs / f"pairs-db-retrieval{args.num_map_pairs}.txt"
-    reference_sfm = outputs / f"sfm_{args.local_features}+{args.matcher}"
+    reference_sfm = outputs / f"sfm_{args.local_features}+{args.matcher}".replace(":", "-")
 
-    feature_path = extract_features.main(feature_conf, images, outputs,
+    feature_path = features.main(args.local_features, images, outputs,
                                          image_list=db_names + query_names)
     global_descriptors = global_features.main(
         global_features.DEFAULT_CONF, feature_path, outputs, image_list=db_names + query_names,
@@ -161,7 +150,7 @@ def run(args: argparse.Namespace) -> dict:
     pairs_from_gcsa.main(global_descriptors, sfm_pairs, args.num_map_pairs, query_list=db_names,
                          db_list=db_names, reranker="none", side_info=side,
                          conf={"frustum_filter": True})
-    sfm_matches = match_features.main(matcher_conf, sfm_pairs, feature_conf["output"], outputs)
+    sfm_matches = matching.main(args.matcher, sfm_pairs, feature_conf["output"], outputs)
     if not (reference_sfm / "points3D.bin").exists():
         triangulation.main(reference_sfm, reference, images, sfm_pairs, feature_path, sfm_matches)
 
@@ -184,7 +173,7 @@ def run(args: argparse.Namespace) -> dict:
                                  query_prefix="query", db_model=reference_sfm,
                                  reranker=reranker, num_candidates=args.num_candidates,
                                  checkpoint=checkpoint, side_info=side)
-        loc_matches = match_features.main(matcher_conf, loc_pairs, feature_conf["output"],
+        loc_matches = matching.main(args.matcher, loc_pairs, feature_conf["output"],
                                           outputs)
         for k, pairs_k in write_top_pairs(loc_pairs, num_loc).items():
             results = outputs / f"results-{reranker}{k}.txt"
