@@ -380,7 +380,8 @@ def test_ctrl_c_while_rendering_ends_in_one_line(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", SYNTH, "--output", str(tmp_path / "scene"), "--preset", "default",
          "--num_workers", "2"], stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
-        start_new_session=True)
+        start_new_session=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # not ignored as in `&`
     seen = ""
     while "render:" not in seen:  # the progress bar of the render pool
         char = proc.stderr.read(1)
