@@ -348,17 +348,17 @@ def cli(argv: Sequence[str] | None = None) -> Path:
     check_conf(args.conf, "--conf")
     resolve_device(args.device)
     existing_file("--pairs", args.pairs)
-    feats: Path | str = Path(args.features)
-    features = feats
+    feats: Path | str = Path(args.features)  # what main takes: a path, or a name in export_dir
+    features_file = feats
     if not feats.exists() and args.export_dir is not None:
-        feats = args.features  # a features name in export_dir
-        features = args.export_dir / f"{feats}.h5"
-    existing_file("--features", features)
+        feats = args.features
+        features_file = args.export_dir / f"{feats}.h5"
+    existing_file("--features", features_file)
     if isinstance(feats, Path) and args.matches is None:
         parser.error("--features is a path: give --matches")
     existing_file("--features_ref", args.features_ref)
     output_dir("--export_dir", args.export_dir)
-    check_h5_output("--matches", args.matches, [args.pairs, features, args.features_ref])
+    check_h5_output("--matches", args.matches, [args.pairs, features_file, args.features_ref])
     return main(args.conf, args.pairs, feats, args.export_dir, args.matches, args.features_ref,
                 args.overwrite, args.device)
 

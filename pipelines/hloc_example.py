@@ -139,7 +139,7 @@ def run(args: argparse.Namespace) -> dict:
     reference_sfm = outputs / f"sfm_{args.local_features}+{args.matcher}".replace(":", "-")
 
     feature_path = features.main(args.local_features, images, outputs,
-                                         image_list=db_names + query_names)
+                                 image_list=db_names + query_names)
     global_descriptors = global_features.main(
         global_features.DEFAULT_CONF, feature_path, outputs, image_list=db_names + query_names,
         fit_list=db_names)
@@ -173,8 +173,7 @@ def run(args: argparse.Namespace) -> dict:
                                  query_prefix="query", db_model=reference_sfm,
                                  reranker=reranker, num_candidates=args.num_candidates,
                                  checkpoint=checkpoint, side_info=side)
-        loc_matches = matching.main(args.matcher, loc_pairs, feature_conf["output"],
-                                          outputs)
+        loc_matches = matching.main(args.matcher, loc_pairs, feature_conf["output"], outputs)
         for k, pairs_k in write_top_pairs(loc_pairs, num_loc).items():
             results = outputs / f"results-{reranker}{k}.txt"
             localize_sfm.main(reference_sfm, queries, pairs_k, feature_path, loc_matches, results)

@@ -161,9 +161,8 @@ def main(
                         features=steps.file(features), descriptors=steps.file(global_descriptors),
                         matches=steps.file(matches))
     if not labels.done:
-        centres = {n: T[:3, 3] for n, T in poses.items()}
         queries = ground_truth.model_queries(names, max_queries, seed)
-        held, dropped = ground_truth.place_block(np.stack([centres[n] for n in queries]),
+        held, dropped = ground_truth.place_block(np.stack([poses[q][:3, 3] for q in queries]),
                                                  TEST_FRACTION, TEST_GAP, seed)
         held_out = [q for q, h in zip(queries, held) if h]
         ground_truth.main_from_model(reference_sfm, global_descriptors, features,
