@@ -1,6 +1,6 @@
 """`--reranker none` retrieval against a faithful reimplementation of hloc's, and peak memory.
 
-hloc's `pairs_from_retrieval` (hloc 1.5, as described in shared/spec/hloc-interface.md §5):
+hloc's `pairs_from_retrieval` (hloc 1.5):
 one float32 Q x M similarity matrix (einsum), a Q x M boolean self-match mask from comparing
 the name arrays, scores < 0 and self-matches set to -inf in place, torch.topk per row, and the
 finite entries kept. Ours: `gcsa_hloc.retrieval.topk_similar` with the same rules, computed in

@@ -1,6 +1,6 @@
 """Time and peak memory of every file-touching stage at LaMAR scale (issue 10).
 
-Builds hloc-format files (spec shared/spec/hloc-interface.md §1-4) with h5py, at 1/4, 1/2 and
+Builds hloc-format files (hloc 1.5's layouts) with h5py, at 1/4, 1/2 and
 full size (default full size: 50 000 map + 5 000 query images): global descriptors (NetVLAD,
 4096-D float16), local features (512 keypoints, 128-D float16 descriptors: several GB), the
 top-10 matches of every query (int16 / float16), side information in `side_info`'s layout

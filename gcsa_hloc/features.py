@@ -1,6 +1,6 @@
 """Local feature extraction (ALIKED, DISK through the LightGlue API) into hloc's features.h5.
 
-The file layout is hloc's exactly (shared/spec/hloc-interface.md §2): one group per image name
+The file layout is hloc 1.5's `extract_features` exactly: one group per image name
 with `keypoints` (N, 2) at original resolution in hloc's pixel convention (top-left pixel centre
 at (0, 0)), `descriptors` (D, N), `keypoint_scores` (N,), `image_size` int64 (W, H) and the
 `uncertainty` attribute on `keypoints`. Confs are small dicts as in hloc; where hloc is

@@ -1,6 +1,6 @@
 """Match the local features of a pairs file into hloc's matches.h5 (LightGlue, or fast MNN).
 
-Layout as hloc (shared/spec/hloc-interface.md §3): one group per pair at `names_to_pair(a, b)`
+Layout as hloc 1.5's `match_features`: one group per pair at `names_to_pair(a, b)`
 with `matches0` int16 (N_a,) (index into b's keypoints or -1) and `matching_scores0` float16.
 (a, b) and (b, a) are matched once; pairs already in the output (either orientation) are
 skipped.

@@ -1,6 +1,6 @@
 """Test helper: checkpoints in the exact layout of the reference implementation (ghanning/GCSA).
 
-Written from the layout in shared/spec/gcsa-method.md, not with gcsa_hloc.model: the constructor
+Written from the reference implementation's checkpoint layout, not with gcsa_hloc.model: the constructor
 arguments as top-level keys, "affinity" (names in order) and "model" (the state dict under the
 reference key names), and nothing else; in particular no "affinity_conf", which only our
 checkpoints carry. The weights are random, from torch.manual_seed(seed).

@@ -1,4 +1,4 @@
-"""LaMAR "Capture" scenes read and written, one module per component (shared/spec/lamar-capture.md).
+"""LaMAR "Capture" scenes read and written, one module per component (scantools' layout).
 
 Readers and writers sit side by side, so the format is described once: `write_x(read_x(f))`
 reproduces `f`. Malformed input raises `FormatError` naming file, line and what was expected;

@@ -1,7 +1,7 @@
 """Readers and writers for hloc's file formats (global/local features, matches, pairs, lists,
 COLMAP models, results), and the safe file handling they share.
 
-The layouts follow hloc 1.5 exactly (see shared/spec/hloc-interface.md), so files written here
+The layouts follow hloc 1.5 exactly, so files written here
 are read by hloc's own utilities and the other way round. One module per kind of file:
 `files` (atomic writes, locks, temporaries, text and npz reading), `h5` (locked reading,
 listing, `H5Appender`), `features`, `matches`, `pairs`, `colmap`, and `results` (hloc's

@@ -7,7 +7,7 @@ multiple of 90 degrees about its room's vertical axis: identical views of two co
 by a rotation, so their matches fail the true epipolar geometry (a pure translation would satisfy
 it for x' = x, and ground-truth labels and localization would accept the wrong room). Images are
 rendered by a vectorised numpy ray caster of textured axis-aligned boxes; everything is written
-in LaMAR's Capture layout (shared/spec/lamar-capture.md): `map`, `query_val_phone`,
+in LaMAR's Capture layout (as scantools reads it): `map`, `query_val_phone`,
 `query_val_hololens`.
 
 Modules: params (defaults, presets, checks), layout (textures, designs, rooms, radio sources),

@@ -1,5 +1,5 @@
 """The synthetic scene on disk: its sessions assembled from walks, written in LaMAR's Capture
-layout (shared/spec/lamar-capture.md) with the generator's own files beside them, and the CLI.
+layout (as scantools reads it) with the generator's own files beside them, and the CLI.
 
 Sessions: `map` (every subsession walks through every room), `query_val_phone` and
 `query_val_hololens` (walks through a few rooms, odometry in a drifting local frame, the true
