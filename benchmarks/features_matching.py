@@ -7,7 +7,7 @@ scoring for 10k pairs against the time of matching them. Also same-room precisio
 variants on the map images. Timings share the machine with whatever else runs: the load
 average is printed; compare the ratios, measured side by side.
 
-    python benchmarks/features_matching.py [--scene DIR] [--num_pairs 120]
+    python -m benchmarks.features_matching [--scene DIR] [--num_pairs 120]
 """
 from __future__ import annotations
 

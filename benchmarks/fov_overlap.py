@@ -11,7 +11,7 @@ the max absolute error of each method against "shapely fine", measured in one ru
 torch thread count, idle and with a busy second process (`--loads`: its threads). Ours is timed
 on one block at a time and, as the re-ranker calls it, on a batch of 32 blocks (per block).
 
-    python benchmarks/fov_overlap.py [--blocks 2] [--threads 1 2] [--loads 0 2]
+    python -m benchmarks.fov_overlap [--blocks 2] [--threads 1 2] [--loads 0 2]
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ import time
 
 import numpy as np
 import torch
-from cpu_load import busy, load_label
+from benchmarks.cpu_load import busy, load_label
 
 from gcsa_hloc.affinity import positional_db
 from gcsa_hloc.geometry import fov_overlap

@@ -9,7 +9,7 @@ candidate within 2 r on one floor (every FoV pair evaluated exactly). Timings of
 variants are interleaved in one run and the ratios printed, at each torch thread count, idle and
 with a busy second process (`--loads`: its threads); the reference pays 15x (TITAN V).
 
-    python benchmarks/rerank_speed.py [--batches 6] [--worst_case] [--threads 1 2] [--loads 0 2]
+    python -m benchmarks.rerank_speed [--batches 6] [--worst_case] [--threads 1 2] [--loads 0 2]
 """
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 import torch
-from cpu_load import busy, load_label
+from benchmarks.cpu_load import busy, load_label
 
 from gcsa_hloc.affinity import positional_db, radio_affinity
 from gcsa_hloc.model import GCSA, save_checkpoint

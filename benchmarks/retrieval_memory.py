@@ -8,7 +8,7 @@ finite entries kept. Ours: `gcsa_hloc.retrieval.topk_similar` with the same rule
 peak RSS (resource.getrusage ru_maxrss) is its own; "extra" = peak minus the RSS after the
 inputs were built.
 
-    python benchmarks/retrieval_memory.py [--queries 10000 --db 100000 --dim 128]
+    python -m benchmarks.retrieval_memory [--queries 10000 --db 100000 --dim 128]
         [--big_db 1000000 --big_dim 32 --big_queries 1000]
 """
 from __future__ import annotations
@@ -67,7 +67,8 @@ def worker(method: str, num_q: int, num_db: int, dim: int, k: int, out: str) -> 
 
 def run(method: str, num_q: int, num_db: int, dim: int, k: int, tmp: str) -> dict:
     path = f"{tmp}/{method}-{num_db}.npy"
-    cmd = [sys.executable, __file__, "--worker", method, *map(str, (num_q, num_db, dim, k)), path]
+    cmd = [sys.executable, "-m", "benchmarks.retrieval_memory", "--worker", method,
+           *map(str, (num_q, num_db, dim, k)), path]
     out = subprocess.run(cmd, capture_output=True, text=True)
     if out.returncode != 0:
         return dict(method=method, error=(out.stderr.strip().splitlines() or ["killed"])[-1])

@@ -1,4 +1,4 @@
-"""Time and peak memory of every file-touching stage at LaMAR scale (issue 10).
+"""Time and peak memory of every file-touching stage at LaMAR scale.
 
 Builds hloc-format files (hloc 1.5's layouts) with h5py, at 1/4, 1/2 and
 full size (default full size: 50 000 map + 5 000 query images): global descriptors (NetVLAD,
@@ -25,7 +25,7 @@ each size unless --keep (a kept folder is reused by the next run with the same -
 Page cache: warm, each stage's input files are read once just before it (as for a pipeline's
 next step, which reads what the previous one wrote).
 
-    python benchmarks/scale_io.py [--scale 1.0] [--fractions 0.25 0.5 1] [--workdir DIR]
+    python -m benchmarks.scale_io [--scale 1.0] [--fractions 0.25 0.5 1] [--workdir DIR]
         [--keep] [--stages list_global list_features write_pairs pairs_ours pairs_hloc
         labels side_info append]
 """
@@ -50,7 +50,7 @@ from gcsa_hloc import io, pairs_from_gcsa
 from gcsa_hloc.io import (H5Appender, names_to_pair, pairs_to_retrieval, read_keypoints,
                           read_matches_flat, read_pairs)
 from gcsa_hloc.side_info import DELTA_MAX, load_side_info, write_side_info
-from retrieval_memory import hloc_style
+from benchmarks.retrieval_memory import hloc_style
 
 NUM_DB, NUM_QUERIES = 50000, 5000
 DIM, NUM_KP, KP_DIM = 4096, 512, 128
@@ -261,7 +261,8 @@ def warm(paths: list[Path]) -> None:
 
 
 def run_worker(what: str, folder: Path, num_db: int, num_q: int) -> dict:
-    cmd = [sys.executable, __file__, "--worker", what, str(folder), str(num_db), str(num_q)]
+    cmd = [sys.executable, "-m", "benchmarks.scale_io", "--worker", what, str(folder),
+           str(num_db), str(num_q)]
     out = subprocess.run(cmd, capture_output=True, text=True)
     if out.returncode != 0:
         return dict(error=(out.stderr.strip().splitlines() or ["killed"])[-1])

@@ -1,4 +1,4 @@
-"""How hard the synthetic scene is for visual retrieval, and how much radios help (issue 2).
+"""How hard the synthetic scene is for visual retrieval, and how much radios help.
 
 On a generated scene (default preset), for every query image of query_val_phone and
 query_val_hololens (rigs expanded): is the top-1 map image by the project's default global
@@ -6,7 +6,7 @@ descriptor (ALIKED + VLAD) on the wrong floor, and is the nearest map image by r
 alone (gcsa_hloc.side_info's descriptors, 10 s window, past-only for queries; L2) on the right
 floor? Targets: >= 25% wrong floor visually, >= 90% right floor by radio.
 
-    python benchmarks/scene_difficulty.py --work outputs/difficulty [--preset default --seed 0]
+    python -m benchmarks.scene_difficulty --work outputs/difficulty [--preset default --seed 0]
 """
 from __future__ import annotations
 

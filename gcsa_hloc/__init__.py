@@ -3,9 +3,9 @@ import logging
 import os
 
 # Tensors of 2 MB and more on transparent huge pages (PyTorch's CPU allocator reads this once,
-# when torch loads: import gcsa_hloc first). Each fresh large tensor otherwise costs a page
-# fault per 4 kB: a (32, 65, 8192) product 30-40 ms instead of 6-11, training ~25 % slower.
-# Memory layout only, the same numbers; a value the user set is kept.
+# when torch loads: import gcsa_hloc first), so a fresh large tensor does not cost a page fault
+# per 4 kB (docs/performance.md). Memory layout only, the same numbers; a value the user set
+# is kept.
 os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
 
 formatter = logging.Formatter(

@@ -11,11 +11,10 @@ define too are `hloc:aliked-n16` (no keypoint cap, resize_max 1024, float16 keyp
 into `feats-aliked-n16-k512.h5`.
 
 Images are never up-sampled: `resize_max=None` keeps the original size, and a `resize_max`
-only shrinks larger images (cv2 area interpolation, as hloc). Measured on 2 CPU cores, batching
-same-size images through ALIKED is slower than one image at a time (0.35 vs 0.32 s/image for
-aliked-n16 at 320 px) and needs a fixed keypoint count, so images are processed one by one:
-on the CPU one image per torch thread (`threads.spread_items`: 1.34-1.45x faster on 2 cores
-than each image on both, and the features then equal a 1-thread run's). The extractor runs
+only shrinks larger images (cv2 area interpolation, as hloc). Images are processed one by one
+(batching same-size images through ALIKED is no faster on a CPU and needs a fixed keypoint
+count): on the CPU one image per torch thread (`threads.spread_items`: faster than each image
+on all threads, and the features equal a 1-thread run's; docs/performance.md). The extractor runs
 on `device` (`--device`; default CUDA when available); under torchrun each rank extracts its
 share of the images and rank 0 merges them (`gcsa_hloc.distributed`).
 """

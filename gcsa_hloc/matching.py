@@ -7,10 +7,10 @@ skipped.
 
 Matchers:
 - `aliked+lightglue` (default), `disk+lightglue`: LightGlue, one pair at a time, on the CPU
-  one pair per torch thread (`threads.spread_items`: 1.22-1.28x faster on 2 cores than each
-  pair on both, and the matches then equal a 1-thread run's). Measured on 2 CPU cores,
-  batching pairs is not faster (0.57 vs 0.54 s/pair at 512 keypoints) and turns off
-  LightGlue's adaptive depth/width, which is what makes it fast.
+  one pair per torch thread (`threads.spread_items`: faster than each pair on all threads,
+  and the matches equal a 1-thread run's). Pairs are not batched: batching is no faster on a
+  CPU and turns off LightGlue's adaptive depth and width, which is what makes it fast
+  (docs/performance.md).
 - `mnn`: mutual nearest neighbours of the (cosine) descriptor similarities with a ratio test
   and a minimum similarity, batched over pairs in torch; ~100x faster than LightGlue on CPU,
   meant for labelling many candidate pairs (ground_truth.py).

@@ -116,9 +116,9 @@ def spread_items(fn: Callable[[T], R], items: Iterable[T], device: torch.device 
     one of the torch threads (`spread`'s pool, ops serial), at most `ahead` items per thread
     ahead of the consumer; on a GPU or with one thread, on this thread.
 
-    For a network run image by image or pair by pair (local features, LightGlue): on 2 cores
-    an item per thread is 1.2-1.4x faster than splitting each layer over both threads, and the
-    outputs no longer depend on the thread count (a convolution or matrix product split over
+    For a network run image by image or pair by pair (local features, LightGlue): an item per
+    thread is faster than splitting each layer over the threads (docs/performance.md), and the
+    outputs do not depend on the thread count (a convolution or matrix product split over
     threads rounds differently). `items` is read on this thread (e.g. from an h5 file)."""
     workers = _threads_on(device)
     if workers <= 1:

@@ -45,10 +45,9 @@ CONFS: dict[str, dict[str, Any]] = {
         "output_dim": 768, "num_heads": 12, "input_dropout": 0.2, "attn_dropout": 0.2,
         "radio_dropout": 0.0, "weight_decay": 0.0, "epochs": 5,
     },
-    # The synthetic default on 2 CPU cores. Measured on it (closing note of issue 5): with 360 map
-    # images a learned W (8192 -> 256, 2 M parameters) memorises the map, and as the frozen input
-    # of stage 2 it costs 17 points of query_val mAP@10 (55.1 -> 37.9); so W is the identity here
-    # (proj_dim None: no stage 1) and stage 2 is regularised harder (weight decay 0.05).
+    # The synthetic default on 2 CPU cores. W is the identity (proj_dim None: no stage 1): on a
+    # map of a few hundred images a learned W memorises the map and, frozen, costs stage 2 its
+    # accuracy (docs/training-stability.md); stage 2 is regularised harder (weight decay 0.05).
     "cpu": {
         **_PAPER, "proj_dim": None, "K1": 64, "epochs1": 6,
         "K": 63, "L": 63, "output_dim": 128, "num_heads": 4,

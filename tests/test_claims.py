@@ -165,5 +165,5 @@ def test_gcsa_separates_look_alike_floors_by_radio(tmp_path, one_thread):
     a floor's views and their twins', so it cannot be what tells the floors apart."""
     got = claim_map10(tmp_path, seed=0)
     assert got["gcsa"] > got["none"] + MARGIN, got
-    assert got["random"] <= got["none"] + MARGIN, got
+    assert got["random"] < got["none"], got  # a reshuffle of the candidates loses order
     assert got["visual"] <= got["none"] + MARGIN, got

@@ -1,5 +1,6 @@
 """Local feature extraction into hloc's features.h5."""
 import shutil
+import sys
 
 import cv2
 import h5py
@@ -130,11 +131,12 @@ def test_undecodable_image(images, extracted, tmp_path):
     assert not (tmp_path / "n.h5").exists()
 
 
-def test_missing_image_and_unknown_conf(images, tmp_path):
+def test_missing_image_and_unknown_conf(images, tmp_path, monkeypatch):
     root, names = images
     with pytest.raises(FileNotFoundError, match="missing.jpg"):
         features.main("aliked-n16", root, image_list=["missing.jpg"],
                       feature_path=tmp_path / "f.h5")
+    monkeypatch.setitem(sys.modules, "hloc", None)  # hloc absent, wherever the tests run
     with pytest.raises(ValueError, match="hloc"):
         features.main("superpoint_aachen", root, image_list=names, feature_path=tmp_path / "f.h5")
     assert not (tmp_path / "f.h5").exists()

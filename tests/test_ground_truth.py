@@ -214,7 +214,7 @@ def test_labels_follow_rooms(labelled):
     assert counts["other_floor"] >= 20 and counts["same_room"] >= 20, counts
     same_rate = counts["same_room_relevant"] / counts["same_room"]
     other_rate = counts["other_floor_relevant"] / counts["other_floor"]
-    assert counts["same_room_relevant"] >= 10 and same_rate >= 0.1, counts
+    assert counts["same_room_relevant"] >= 10 and same_rate >= 0.2, counts  # measured 24 of 97
     assert other_rate <= 0.05 and other_rate <= same_rate / 4, counts
 
 

@@ -238,7 +238,7 @@ def test_bad_scene_dir_exits_with_message(tmp_path):
         lamar_localize.main(["--scene_dir", str(tmp_path / "scene"), "--reranker", "magic"])
 
 
-# ---- the step layer: cache by data identity, safe concurrent appends (issue 10) ----
+# ---- the step layer: cache by data identity, safe concurrent appends ----
 
 FAST = ["--matcher", "mnn", "--num_loc", "1", *ARGS]
 

@@ -1,11 +1,11 @@
 """The least time the first command's two network steps can take on this machine at today's
 confs: ALIKED on every image and LightGlue on every matched pair, at their measured cost per
-item run one item per thread (as features.py and matching.py run them), against issue 14's
-4-minute budget for the whole cold run. And why they cost what they cost: LightGlue's share
+item run one item per thread (as features.py and matching.py run them), against a 4-minute
+budget for the whole cold run. And why they cost what they cost: LightGlue's share
 of time in matrix products, and the rate of a product of LightGlue's shape against a large one
 (how near this CPU's arithmetic peak it already runs).
 
-    python benchmarks/compute_floor.py --outputs outputs [--scene_dir DIR] [--num_images 48]
+    python -m benchmarks.dev.compute_floor --outputs outputs [--scene_dir DIR] [--num_images 48]
         [--num_pairs 80]
 
 `--outputs` is the folder of a finished `pipelines.lamar_localize` run: its image and
@@ -21,15 +21,15 @@ from typing import Callable
 
 import numpy as np
 import torch
-from item_threads import run_inputs
-from step_revisions import one
+from benchmarks.dev.item_threads import run_inputs
+from benchmarks.dev.step_revisions import one
 
 from gcsa_hloc import features, matching
 from gcsa_hloc.io import list_h5_names
 from gcsa_hloc.threads import spread_items
 
 MATCHED_PAIRS = ("map-*/pairs.txt", "query-*/pairs-top10.txt")  # what LightGlue matched
-BUDGET = 240.0  # seconds: issue 14's cold run, scene generation included
+BUDGET = 240.0  # seconds: the goal for the whole cold run, scene generation included
 # Self-time of these ops is "matrix products": LightGlue's linear layers and attention.
 PRODUCTS = ("aten::addmm", "aten::mm", "aten::bmm", "aten::baddbmm",
             "aten::_scaled_dot_product_flash_attention_for_cpu")

@@ -3,7 +3,7 @@ against one item per thread (`gcsa_hloc.threads.spread_items`, what features.py 
 do now), on the images and pairs of a main-job run, rounds of the two interleaved so that load
 hits both alike; and whether the outputs equal a 1-thread run's, bit for bit.
 
-    python benchmarks/item_threads.py --outputs outputs [--num_images 48] [--num_pairs 80]
+    python -m benchmarks.dev.item_threads --outputs outputs [--num_images 48] [--num_pairs 80]
 
 `--outputs` is the folder of a `pipelines.lamar_localize` run (its scene images, features and
 pairs are read, nothing is written). Run on an otherwise idle machine: the ratio is the point.

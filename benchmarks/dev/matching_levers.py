@@ -3,7 +3,7 @@ caps. For each variant, seconds per pair and how its matches compare with the de
 (share of the default's matches kept, matches per pair), interleaved pair by pair in one run
 so that load hits every variant alike.
 
-    python benchmarks/matching_levers.py --outputs outputs [--num_pairs 80] [--threads 2]
+    python -m benchmarks.dev.matching_levers --outputs outputs [--num_pairs 80] [--threads 2]
 
 `--outputs` is the folder of a `pipelines.lamar_localize` run (its features and its map-map
 and query pairs are read, nothing is written). Matches that change move the recall of a full

@@ -8,7 +8,7 @@ of identical matches: features and LightGlue run one item per thread in either, 
 should be identical; the batched mutual-NN may differ in the last float bits between thread
 counts).
 
-    python benchmarks/sharded_steps.py [--scene DIR] [--images 96] [--lightglue_pairs 150]
+    python -m benchmarks.dev.sharded_steps [--scene DIR] [--images 96] [--lightglue_pairs 150]
 """
 from __future__ import annotations
 

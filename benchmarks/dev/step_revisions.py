@@ -5,7 +5,7 @@ and the machine's drift hit both alike. Prints each step's median wall time befo
 their ratio, and whether the outputs are the same (h5 files: every dataset; training: the
 model's weights).
 
-    python benchmarks/step_revisions.py --outputs outputs --before HEAD [--rounds 3]
+    python -m benchmarks.dev.step_revisions --outputs outputs --before HEAD [--rounds 3]
         [--steps features lightglue mnn training] [--images 48] [--lightglue_pairs 120]
 
 `--outputs` is the folder of a `pipelines.lamar_localize` run with the default CPU confs (its
@@ -28,11 +28,11 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from sharded_steps import compare  # noqa: E402
+from benchmarks.dev.sharded_steps import compare  # noqa: E402
 
 from gcsa_hloc.io import read_pairs, write_pairs  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def one(run: Path, pattern: str) -> Path:

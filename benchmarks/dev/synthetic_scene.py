@@ -1,6 +1,6 @@
 """Generation time and size of the synthetic LaMAR scene per preset.
 
-    python benchmarks/synthetic_scene.py [--presets tiny default] [--seed 0] [--num_workers N]
+    python -m benchmarks.dev.synthetic_scene [--presets tiny default] [--seed 0] [--num_workers N]
 """
 from __future__ import annotations
 

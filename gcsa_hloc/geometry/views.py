@@ -33,7 +33,7 @@ _PI = torch.tensor(math.pi, dtype=torch.float64)
 
 
 def _select_scales(dtype: torch.dtype) -> tuple[float, float, float]:
-    """(tiny, huge, below_ulp) of `dtype` for selects by arithmetic (a mask costs ~5x an
+    """(tiny, huge, below_ulp) of `dtype` for selects by arithmetic (a mask costs several times an
     arithmetic op on the CPU): huge times any non-zero difference here is beyond every bound,
     tiny makes an exact zero non-zero and leaves any other value as it is, below_ulp is less
     than an ulp of pi / 2."""

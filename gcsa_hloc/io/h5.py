@@ -58,7 +58,7 @@ def list_h5_names(path: Path | str) -> list[str]:
     """Names of all groups that hold a dataset (hloc's list_h5_names), sorted.
 
     The same walk as hloc's `visititems` (HDF5's object visit), but typed by HDF5's object
-    info instead of opening a Python object per entry: 3-4x faster on 50k-image files.
+    info instead of opening a Python object per entry, which dominates on LaMAR-size files.
     """
     with opened_h5(path) as fd:
         return sorted(h5_items(fd))
@@ -203,8 +203,8 @@ def _h5_type(dtype: np.dtype) -> h5py.h5t.TypeID:
 
 def _new_dataset(group: h5py.h5g.GroupID, key: str, value) -> h5py.h5d.DatasetID:
     """`create_dataset(key, data=value)` in `group` (same type, layout and creation properties)
-    through h5py's low-level API for numeric arrays: with `_new_group` 0.24 instead of 0.52 ms
-    per item of two datasets; anything else through h5py's own."""
+    through h5py's low-level API for numeric arrays (about half the time per item of the
+    high-level call); anything else through h5py's own."""
     data = np.asarray(value)
     if data.ndim == 0 or data.dtype.kind not in "biuf":
         return h5py.Group(group).create_dataset(key, data=data).id

@@ -70,8 +70,8 @@ def read_matches(h5: Path | str | h5py.File, name0: str, name1: str
 
 def _read_dataset(fd: h5py.File, path: str) -> np.ndarray | None:
     """The dataset at `path` of an open file, or None where there is none (or no dataset):
-    through h5py's low-level API, which makes `read_matches_flat` 1.6x faster than `group.get`
-    + `[()]` per dataset (23 040 label pairs: 6.2 vs 10.1 s)."""
+    through h5py's low-level API, which is cheaper per dataset than `group.get` + `[()]` (it
+    matters for the tens of thousands of label pairs `read_matches_flat` reads)."""
     try:
         dset = h5py.h5d.open(fd.id, path.encode())
     except (KeyError, ValueError, TypeError):
