@@ -5,7 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gcsa_hloc import features, hloc_export
+from gcsa_hloc import features, hloc_export, pairs_from_gcsa
 from gcsa_hloc.capture import Capture
 from gcsa_hloc.evaluate import pose_errors
 from gcsa_hloc.io import pairs_to_retrieval, read_pairs, read_results
@@ -40,11 +40,11 @@ def overall(report: dict, reranker: str, k: int, threshold: str = "5deg_1m") -> 
         s["num_queries"] for s in sessions)
 
 
-# Lowest top-1 (5 deg, 1 m) recall each pair generation must reach on the 15 tiny queries.
-# gcsa trains with the `small` conf (converged, an ensemble of 3): 60.0 %, as `none`, with
-# training seed 0; the 3 epochs of the `tiny` conf gave 6.7-46.7 % from one draw of its
-# dropout mask or seed to the next. 2 of 15 queries still tells it from a broken re-ranker (~0).
-TOP1_FLOOR = {"none": 30.0, "gcsa": 13.3}
+# Lowest top-1 (5 deg, 1 m) recall each pair generation must reach on the 15 tiny queries:
+# both give 60.0 % (gcsa trained with the `small` conf, converged, training seed 0), and 40.0 %
+# (6 of 15) leaves three queries for another machine's draw. Lists of the right images in a
+# wrong order (the re-ranking reversed) fall below it.
+TOP1_FLOOR = {"none": 40.0, "gcsa": 40.0}
 
 
 def test_localizes(run):
@@ -63,18 +63,26 @@ def test_localizes(run):
         assert set(results) <= set(read_results(dataset / hloc_export.QUERY_GT))
 
 
-def test_pairs_and_checkpoint(run):
+def test_pairs_and_checkpoint(run, tmp_path):
     dataset, outputs, _ = run
     none = pairs_to_retrieval(read_pairs(outputs / "pairs-query-none10.txt"))
     gcsa = pairs_to_retrieval(read_pairs(outputs / "pairs-query-gcsa10.txt"))
     gt = read_results(dataset / hloc_export.QUERY_GT)
     assert set(none) == set(gcsa) == set(gt)
     assert all(len(v) == 10 for v in none.values())
-    assert none != gcsa  # the re-ranker changed some lists
     top1 = pairs_to_retrieval(read_pairs(outputs / "pairs-query-gcsa10-top1.txt"))
     assert top1 == {q: v[:1] for q, v in gcsa.items()}
     ckpt = list((outputs / "gcsa").glob("train/gcsa-*/gcsa.pt"))
     assert len(ckpt) == 1
+    # GCSA reorders the retrieval's top K (the checkpoint's K): each list holds only images of
+    # the plain retrieval's top max(K, 10), and some lists are reordered
+    wide = max(read_checkpoint(ckpt[0])["K"], 10)
+    retrieved = pairs_to_retrieval(read_pairs(pairs_from_gcsa.main(
+        outputs / "global-feats-vlad.h5", tmp_path / "none-wide.txt", wide, query_prefix="query",
+        db_model=dataset / "reference_model", reranker="none")))
+    outside = {q: sorted(set(gcsa[q]) - set(retrieved[q])) for q in gcsa}
+    assert not any(outside.values()), outside
+    assert sum(gcsa[q] != none[q] for q in gcsa) > 0
     ckpt = read_checkpoint(ckpt[0])
     assert ckpt["affinity"] == ["positional-db"]  # no radio, no compass
     heldout = ckpt["heldout"]  # the gain on a place held out from training, with its interval
