@@ -101,13 +101,15 @@ EXEMPT = {
 
 
 def test_every_command_line_goes_through_the_one_error_wrapper_and_has_error_cases():
-    cases = "".join(p.read_text() for p in Path(__file__).parent.glob("test_errors_*.py"))
+    """Each command line runs through `errors.command` and is the module of at least three of
+    the `Case`s the error modules run (a name in a comment or a string is not a case)."""
+    cases = error_cases()
     modules = command_line_modules()
     assert len(modules) >= 17
     for module, entry in modules:
         function = getattr(importlib.import_module(module), entry)
         assert function.__code__.co_qualname == "command.<locals>.run", f"{module}.{entry}"
-        assert f'"{module}"' in cases, f"no error case runs {module}"
+        assert sum(c.module == module for c in cases) >= 3, f"too few error cases run {module}"
 
 
 def test_every_command_line_has_a_case_of_an_output_onto_an_input():
