@@ -68,3 +68,11 @@ def replace_line(path: Path, contains: str, new: str) -> int:
     lines[i] = new
     path.write_text("\n".join(lines) + "\n")
     return i + 1
+
+
+def hide_hloc(monkeypatch) -> None:
+    """Make hloc unimportable for one test, wherever the tests run: the package and every
+    submodule an earlier test imported."""
+    import sys
+    for name in [n for n in sys.modules if n == "hloc" or n.startswith("hloc.")] + ["hloc"]:
+        monkeypatch.setitem(sys.modules, name, None)

@@ -1,6 +1,5 @@
 """Local feature extraction into hloc's features.h5."""
 import shutil
-import sys
 
 import cv2
 import h5py
@@ -11,6 +10,8 @@ import torch
 from gcsa_hloc import features
 from gcsa_hloc.capture import Capture
 from gcsa_hloc.io import list_h5_names, read_features, read_keypoints
+
+from helpers import hide_hloc  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -136,7 +137,7 @@ def test_missing_image_and_unknown_conf(images, tmp_path, monkeypatch):
     with pytest.raises(FileNotFoundError, match="missing.jpg"):
         features.main("aliked-n16", root, image_list=["missing.jpg"],
                       feature_path=tmp_path / "f.h5")
-    monkeypatch.setitem(sys.modules, "hloc", None)  # hloc absent, wherever the tests run
+    hide_hloc(monkeypatch)
     with pytest.raises(ValueError, match="hloc"):
         features.main("superpoint_aachen", root, image_list=names, feature_path=tmp_path / "f.h5")
     assert not (tmp_path / "f.h5").exists()

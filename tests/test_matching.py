@@ -10,7 +10,7 @@ from gcsa_hloc.capture import Capture
 from gcsa_hloc.errors import FormatError
 from gcsa_hloc.io import names_to_pair, read_keypoints, read_matches, write_pairs
 
-from helpers import shared_features  # noqa: E402
+from helpers import hide_hloc, shared_features  # noqa: E402
 
 
 def write_features(path: Path, feats: dict[str, dict]) -> Path:
@@ -159,8 +159,9 @@ def test_float_image_size_and_descriptor_size(permuted, tmp_path):
         matching.main("aliked+lightglue", pairs, feats, matches=tmp_path / "m.h5")
 
 
-def test_unknown_conf_without_hloc(permuted, tmp_path):
+def test_unknown_conf_without_hloc(permuted, tmp_path, monkeypatch):
     feats, pairs, _ = permuted
+    hide_hloc(monkeypatch)
     with pytest.raises(ValueError, match="hloc"):
         matching.main("superglue", pairs, feats, matches=tmp_path / "m.h5")
 
