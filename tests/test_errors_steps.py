@@ -215,8 +215,8 @@ CASES = [
          lambda g, t: feats(g, t, feature_path=bad_file(t, "text")),
          lambda g, t: ["--feature_path", t / "bad-text"]),
     # global_features
-    Case("global-unknown-conf", GLOBAL, lambda g, t: glob(g, t, conf="netvlad"),
-         lambda g, t: ["--conf", "'netvlad'", "vlad"]),
+    Case("global-unknown-conf", GLOBAL, lambda g, t: glob(g, t, conf="netvlad2"),
+         lambda g, t: ["--conf", "'netvlad2'", "vlad"]),
     Case("global-features-truncated", GLOBAL,
          lambda g, t: glob(g, t, features=bad_file(t, "truncated", g.features)),
          lambda g, t: [t / "bad-truncated.h5"]),
@@ -233,8 +233,8 @@ CASES = [
          lambda g, t: glob(g, t, vocabulary=bad_file(t, "garbage")),
          lambda g, t: [t / "bad-garbage"]),
     # matching
-    Case("matching-unknown-conf", MATCH, lambda g, t: match(g, t, conf="superglue"),
-         lambda g, t: ["--conf", "'superglue'", "mnn"]),
+    Case("matching-unknown-conf", MATCH, lambda g, t: match(g, t, conf="superglue2"),
+         lambda g, t: ["--conf", "'superglue2'", "mnn"]),
     Case("matching-pairs-malformed", MATCH,
          lambda g, t: match(g, t, pairs=text(t, "p.txt", f"{map_names(g)[0]}\n")),
          lambda g, t: [f"{t / 'p.txt'}:1"]),

@@ -7,7 +7,7 @@ import pytest
 
 from gcsa_hloc import features, hloc_export, pairs_from_gcsa
 from gcsa_hloc.capture import Capture
-from gcsa_hloc.evaluate import pose_errors
+from gcsa_hloc.evaluate import match_names, pose_errors
 from gcsa_hloc.io import pairs_to_retrieval, read_pairs, read_results
 from gcsa_hloc.model import read_checkpoint
 from pipelines import hloc_example
@@ -59,8 +59,11 @@ def test_localizes(run):
         assert overall(report, reranker, 10) >= 60.0, report[reranker]
         assert overall(report, reranker, 1) >= TOP1_FLOOR[reranker], report[reranker]
         assert overall(report, reranker, 10, "1deg_10cm") >= 40.0, report[reranker]
+        # every estimate is one query's, however it is named (hloc's localize_sfm writes
+        # camera/basename where hloc is installed, ours the full name)
         results = read_results(outputs / f"results-{reranker}10.txt")
-        assert set(results) <= set(read_results(dataset / hloc_export.QUERY_GT))
+        gt_names = list(read_results(dataset / hloc_export.QUERY_GT))
+        assert len(match_names(results, gt_names, "results")) == len(results) > 0
 
 
 def test_pairs_and_checkpoint(run, tmp_path):
