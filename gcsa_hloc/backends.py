@@ -96,11 +96,11 @@ def hloc_names(ours: Mapping[str, dict], hloc_name: str,
                                     for n, c in hloc.confs.items() if keep(c)]
 
 
-def resolve_conf(conf: str | dict, ours: Mapping[str, dict], hloc_name: str,
+def resolve_conf(conf: str | dict, ours: Mapping[str, dict], hloc_name: str, what: str,
                  is_ours: Callable[[dict], bool] = lambda c: True) -> tuple[dict, bool]:
-    """(conf dict, whether hloc runs it) of a conf already checked by `check_known_conf`: a
-    name of `ours` is ours, any other name hloc's (hloc:<name> too), a dict hloc's unless
-    `is_ours`."""
+    """(conf dict, whether hloc runs it), after `check_known_conf`: a name of `ours` is ours,
+    any other name hloc's (hloc:<name> too), a dict hloc's unless `is_ours`."""
+    check_known_conf(conf, ours, hloc_name, what, None, is_ours)
     if not isinstance(conf, str):
         return conf, not is_ours(conf)
     if conf in ours:

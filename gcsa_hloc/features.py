@@ -89,8 +89,7 @@ def check_conf(conf: str | dict, flag: str | None = None) -> None:
 
 def resolve(conf: str | dict) -> tuple[dict, bool]:
     """(conf dict, whether hloc runs it) of a local feature conf name or dict (`check_conf`)."""
-    check_conf(conf)
-    return resolve_conf(conf, confs, "extract_features", is_ours)
+    return resolve_conf(conf, confs, "extract_features", "local feature", is_ours)
 
 
 def names() -> list[str]:

@@ -205,9 +205,8 @@ def main(
     extractor on `image_dir` instead. Conf, device, paths and image names are checked before
     any descriptor is computed; k-means and VLAD run on `device`.
     """
-    check_conf(conf)
+    conf, theirs = resolve_conf(conf, confs, "extract_features", "global descriptor", is_ours)
     dev = resolve_device(device)
-    conf, theirs = resolve_conf(conf, confs, "extract_features", is_ours)
     if theirs:
         hloc = hloc_module("extract_features")
         if image_dir is None:

@@ -88,8 +88,7 @@ def is_ours(conf: dict) -> bool:
 
 def resolve(conf: str | dict) -> tuple[dict, bool]:
     """(conf dict, whether hloc runs it) of a matcher conf name or dict (`check_conf`)."""
-    check_conf(conf)
-    return resolve_conf(conf, confs, "match_features", is_ours)
+    return resolve_conf(conf, confs, "match_features", "matcher", is_ours)
 
 
 def names() -> list[str]:
