@@ -158,7 +158,9 @@ def test_readme_drop_in_runs_as_written(run, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     exec(compile(readme_block("Drop-in for an hloc script"), "README.md", "exec"), {})
     gt = read_results(dataset / hloc_export.QUERY_GT)
-    est = read_results(copy / "results-gcsa10.txt")
+    # hloc's localize_sfm writes camera/basename, ours the full name: mapped one to one
+    est = match_names(read_results(copy / "results-gcsa10.txt"), list(gt), "results")
+    assert len(est) == len(gt)
     rot, trans = pose_errors(est, gt)
     assert np.mean((rot < 5) & (trans < 1)) >= 0.5, (rot, trans)  # 15 queries, top-10 pairs
     assert read_checkpoint(next(copy.glob("gcsa/train/gcsa-*/gcsa.pt")))["affinity"] == [
