@@ -1,12 +1,22 @@
 """GCSA re-ranking with side information for hloc, on LaMAR-format scenes."""
 import logging
 import os
+import sys
 
-# Tensors of 2 MB and more on transparent huge pages (PyTorch's CPU allocator reads this once,
-# when torch loads: import gcsa_hloc first), so a fresh large tensor does not cost a page fault
-# per 4 kB (docs/performance.md). Memory layout only, the same numbers; a value the user set
-# is kept.
-os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
+
+def prepare_program() -> None:
+    """What a program of this project sets before torch loads: tensors of 2 MB and more on
+    transparent huge pages (torch's CPU allocator reads THP_MEM_ALLOC_ENABLE once), so a fresh
+    large tensor does not cost a page fault per 4 kB. Memory layout only, the same numbers; a
+    value the user set is kept."""
+    os.environ.setdefault("THP_MEM_ALLOC_ENABLE", "1")
+
+
+# `python -m gcsa_hloc.<module>` (or `pipelines.<name>`, `benchmarks.<name>`, whose packages
+# import this one first) imports its packages while sys.argv[0] is still "-m": only such a
+# program start prepares the process; a library import changes nothing.
+if sys.argv[:1] == ["-m"]:
+    prepare_program()
 
 formatter = logging.Formatter(
     fmt="[%(asctime)s %(name)s %(levelname)s] %(message)s", datefmt="%Y/%m/%d %H:%M:%S"

@@ -2,6 +2,7 @@
 batch slices; and that the affinities give the same numbers at any thread count."""
 import math
 import threading
+from pathlib import Path
 
 import pytest
 import torch
@@ -200,19 +201,45 @@ def test_spread_items_raises_the_error_of_an_item():
 
 
 
-@pytest.mark.parametrize("module", ["gcsa_hloc", "pipelines"])
-@pytest.mark.parametrize("preset, expected", [(None, "1"), ("0", "0")])
-def test_importing_the_package_first_turns_torch_huge_pages_on(module, preset, expected):
-    """gcsa_hloc (and `pipelines`, which imports it first) set THP_MEM_ALLOC_ENABLE, which torch's
-    CPU allocator reads when torch loads, unless the user set it."""
+# Loaded first by the interpreter (PYTHONPATH): records THP_MEM_ALLOC_ENABLE at the moment
+# torch is first imported, and prints it at exit.
+PROBE = """
+import atexit, os, sys
+
+class TorchProbe:
+    seen = "not imported"
+
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" and TorchProbe.seen == "not imported":
+            TorchProbe.seen = os.environ.get("THP_MEM_ALLOC_ENABLE")
+        return None
+
+sys.meta_path.insert(0, TorchProbe())
+atexit.register(lambda: sys.stderr.write(f"THP at torch import: {TorchProbe.seen}\\n"))
+"""
+
+
+@pytest.mark.parametrize("start, expected", [
+    (["-m", "gcsa_hloc.features", "--help"], "1"),
+    (["-m", "pipelines.lamar_localize", "--help"], "1"),
+    (["-m", "benchmarks.rerank_speed", "--help"], "1"),
+    (["-c", "import gcsa_hloc.features"], "None"),  # a library import sets nothing
+    (["-c", "import pipelines.lamar_localize"], "None"),
+])
+@pytest.mark.parametrize("preset", [None, "0"])
+def test_programs_turn_torch_huge_pages_on_before_torch_loads(start, expected, preset, tmp_path):
+    """A `python -m` start of the project's modules sets THP_MEM_ALLOC_ENABLE (read by torch's
+    CPU allocator when torch loads) before torch is imported, unless the user set it; importing
+    the package from a user's program leaves the process alone."""
     import os
     import subprocess
     import sys
 
+    (tmp_path / "sitecustomize.py").write_text(PROBE)
     env = {k: v for k, v in os.environ.items() if k != "THP_MEM_ALLOC_ENABLE"}
+    env["PYTHONPATH"] = os.pathsep.join([str(tmp_path), str(Path(__file__).parents[1])])
     if preset is not None:
         env["THP_MEM_ALLOC_ENABLE"] = preset
-    code = f"import os, {module}; print(os.environ.get('THP_MEM_ALLOC_ENABLE'))"
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         check=True).stdout.strip()
-    assert out == expected
+    err = subprocess.run([sys.executable, *start], env=env, capture_output=True, text=True,
+                         check=True, cwd=Path(__file__).parents[1]).stderr
+    assert f"THP at torch import: {preset or expected}" in err, err
