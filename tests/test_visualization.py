@@ -1,15 +1,17 @@
 """Pictures: the examples and queries they show are the ones the labels and errors say; every
-PNG the main job and the CLI write is a valid PNG of the size its layout asks for."""
+PNG the main job and the CLI write is a valid PNG that shows them (read back from its pixels)."""
 import struct
 
+import matplotlib.image
 import numpy as np
 import pytest
 
 from gcsa_hloc import visualization as viz
-from gcsa_hloc.capture import Capture
 from gcsa_hloc.io import pairs_to_retrieval, read_pairs
 from gcsa_hloc.labels import load_labels
+from gcsa_hloc.synthetic.params import PRESETS
 from pipelines import lamar_localize
+from pipelines.lamar_localize import device_of
 
 ARGS = ["--reranker", "none", "gcsa", "--matcher", "mnn", "--train_conf", "tiny",
         "--num_label_candidates", "16", "--num_pairs_map", "5", "--num_loc", "1"]
@@ -21,6 +23,40 @@ def png_size(path):
     assert data[:8] == b"\x89PNG\r\n\x1a\n", path
     assert data[12:16] == b"IHDR", path
     return struct.unpack(">II", data[16:24])
+
+
+def bands(rows: np.ndarray) -> list[tuple[int, int]]:
+    """[start, stop) of each run of True."""
+    edges = np.diff(np.r_[0, rows.astype(int), 0])
+    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
+
+
+def colour_mask(pixels: np.ndarray, colour: str) -> np.ndarray:
+    """Pixels within a few levels of an opaque '#rrggbb' colour."""
+    rgb = np.array([int(colour[i:i + 2], 16) for i in (1, 3, 5)])
+    return np.abs(pixels[..., :3] * 255 - rgb).max(-1) <= 12
+
+
+def example_frames(png) -> list[list[bool]]:
+    """The candidate frames of an examples figure, row by row: True for a relevant (green)
+    frame, False for a red one; a row's frames are found along its top edge."""
+    pixels = matplotlib.image.imread(png)
+    green, red = colour_mask(pixels, viz.RELEVANT), colour_mask(pixels, viz.IRRELEVANT)
+    edges = bands((green | red).sum(1) > 100)  # frame tops and bottoms span the row
+    rows = []
+    for top, _ in edges[::2]:
+        line = green[top] | red[top]
+        rows.append([bool(green[top, a:b].any()) for a, b in bands(line)])
+    return rows
+
+
+def panel_frames(png, axis: int = 1) -> int:
+    """Panels of a figure stacked vertically (axis 1) or side by side (axis 0): the dark lines
+    of their frames, two per panel, found as rows (columns) mostly dark."""
+    pixels = matplotlib.image.imread(png)
+    lines = bands((pixels[..., :3].mean(-1) < 0.3).mean(axis) > 0.6)
+    assert len(lines) % 2 == 0, lines
+    return len(lines) // 2
 
 
 def hand_labels():
@@ -114,19 +150,20 @@ def test_main_job_writes_the_pictures(pictures):
                           and not relevant_first(q, ranked[0])}
     assert set(broken) == {q for q in row if relevant_first(q, ranked[0])
                            and not relevant_first(q, ranked[1])}
-    shown = min(len(fixed), 3) + min(len(broken), 3)
-    assert png_size(folder / "examples-none-vs-gcsa.png") == viz.examples_size(shown, 5)
-    assert png_size(folder / "matches-gcsa.png") == viz.matches_size()
+    # one query per pair of rows (none, gcsa), 5 frames each; at rank 1 a fixed query has a
+    # red frame above a green one, a broken query the reverse
+    first = [row[0] for row in example_frames(folder / "examples-none-vs-gcsa.png")]
+    shown = [False, True] * min(len(fixed), 3) + [True, False] * min(len(broken), 3)
+    assert first == shown and shown
+    assert all(len(row) == 5 for row in example_frames(folder / "examples-none-vs-gcsa.png"))
+    pixels = matplotlib.image.imread(folder / "matches-gcsa.png")
+    assert colour_mask(pixels, viz.RELEVANT).sum() > 50  # the correct query's inlier lines
 
-    capture = Capture(scene)
-    map_xyz = np.array([r.cam_to_world[:3, 3] for r in capture.session("map").images()])
-    gt = np.array([r.cam_to_world[:3, 3] for s in ("query_val_hololens", "query_val_phone")
-                   for r in capture.session(s).query_images()])
-    lo, hi = viz.panel_box(np.concatenate([map_xyz, gt]))
-    floors = len(np.unique(viz.floor_of_height(map_xyz[:, 2], map_xyz[:, 2].min(), 3.5)))
+    floors = PRESETS["tiny"]["floors"]  # what the generator built, not what the pictures infer
     for name in ("none", "gcsa"):
-        assert png_size(folder / f"floormap-{name}.png") == viz.floormap_size(floors, tuple(hi - lo))
-    assert png_size(folder / "results.png")  # the recall curves are still there
+        assert panel_frames(folder / f"floormap-{name}.png") == floors
+    devices = {device_of(s) for s in ("query_val_hololens", "query_val_phone")}
+    assert panel_frames(folder / "results.png", axis=0) == len(devices)  # top-1 only: one row
 
 
 def test_no_pictures_flag(pictures, tmp_path):
@@ -138,7 +175,7 @@ def test_no_pictures_flag(pictures, tmp_path):
 
 
 def test_cli_writes_each_picture(pictures, tmp_path):
-    scene, out, results, _ = pictures
+    scene, out, results, folder = pictures
     pairs = [next(out.glob(f"pairs/query-{n}-*/pairs.txt")) for n in ("none", "gcsa")]
     labels = out / results["steps"]["labels_val"] / "labels.npz"
     png = viz.cli(["examples", "--scene", str(scene), "--pairs", *map(str, pairs),
@@ -146,11 +183,13 @@ def test_cli_writes_each_picture(pictures, tmp_path):
                     "--output", str(tmp_path / "ex.png")])
     fixed, broken = viz.select_examples(load_labels(labels),
                                         *[pairs_to_retrieval(read_pairs(p)) for p in pairs], n=1)
-    assert png_size(png) == viz.examples_size(len(fixed) + len(broken), 5)
+    rows = example_frames(png)
+    assert [r[0] for r in rows] == [False, True] * len(fixed) + [True, False] * len(broken)
+    assert len(rows) == 2 * (len(fixed) + len(broken)) > 0
     loc = out / results["rerankers"]["gcsa"]["poses"]["top1"] / "results.txt"
     png = viz.cli(["floormap", "--scene", str(scene), "--results", str(loc), "--name", "gcsa",
                     "--output", str(tmp_path / "floor.png")])
-    assert png_size(png)[0] == 1100
+    assert panel_frames(png) == PRESETS["tiny"]["floors"]
     feats = out / results["steps"]["features"] / "features.h5"
     matches = out / results["steps"]["matches"] / "matches.h5"
     png = viz.cli(["matches", "--scene", str(scene), "--results", str(loc),
@@ -158,7 +197,8 @@ def test_cli_writes_each_picture(pictures, tmp_path):
                     "--reference_sfm", str(out / results["steps"]["sfm"] / "model"),
                     "--features", str(feats), "--matches", str(matches),
                     "--output", str(tmp_path / "m.png")])
-    assert png_size(png) == viz.matches_size()
+    assert colour_mask(matplotlib.image.imread(png), viz.RELEVANT).sum() > 50
+    assert png_size(png) == png_size(folder / "matches-gcsa.png")  # the same layout
     with pytest.raises(SystemExit, match="error: .*does not exist"):
         viz.cli(["floormap", "--scene", str(scene), "--results", str(tmp_path / "nope.txt"),
                   "--output", str(tmp_path / "x.png")])
