@@ -14,6 +14,7 @@ import errno
 import functools
 import logging
 import math
+import re
 import sys
 from pathlib import Path
 from typing import Any, Callable, Iterator, Sequence, TypeVar
@@ -118,6 +119,20 @@ def about(flag: str | None) -> Iterator[None]:
         if flag is None or flag in text:
             raise
         raise type(err)(f"{flag}: {text}") from err
+
+
+@contextlib.contextmanager
+def as_flags(args: argparse.Namespace) -> Iterator[None]:
+    """Name the command line's flags in the user errors raised inside: a message that starts
+    with the name of one of `args` (`main` names its arguments: `results: ...`) starts with
+    its flag instead (`--results: ...`), so that a CLI only parses and `main` checks once."""
+    try:
+        yield
+    except UserError as err:
+        text = message(err)
+        if re.match(r"\w*", text).group() not in vars(args):
+            raise
+        raise type(err)(f"--{text}") from err
 
 
 def is_number(value: Any, integer: bool = False) -> bool:

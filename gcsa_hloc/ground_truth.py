@@ -48,7 +48,7 @@ from . import logger
 from .backends import resolve_device
 from .capture import Capture, ImageRecord, check_sessions
 from .distributed import barrier, init_distributed
-from .errors import (UnknownNameError, UserError, command, existing_dir, existing_file,
+from .errors import (UnknownNameError, UserError, as_flags, command, existing_dir, existing_file,
                      output_file, positive)
 from .geometry import fov_overlap, invert_pose, sampson_errors_of_matches
 from .io import (atomic_path, atomic_paths, check_h5_output, list_h5_names,
@@ -193,13 +193,12 @@ def label_pairs(
     writes the `.npz` (layout in the module docstring) and its `-pairs.txt` / `-scores.txt`
     companions, all three or none (the matches file is appended to in place, item by item).
     Under torchrun every rank matches its share and rank 0 scores and writes; all return once
-    the labels exist."""
+    the labels exist. The output paths are the caller's to check (`check_inputs`)."""
     output = Path(output)
     d = init_distributed(device)
     pairs = [(q, db_names[j]) for q, row in zip(query_names, topk) for j in row]
     stem = output.with_suffix("")
     matches = default_matches(output, matcher) if matches is None else Path(matches)
-    check_outputs(output, features, matches)
     absent = sorted({n for p in pairs for n in p} - set(list_h5_names(features)))
     if absent:
         raise UnknownNameError(f"{len(absent)} image(s) to label are not in the features file "
@@ -245,22 +244,22 @@ def default_matches(output: Path, matcher: str | dict) -> Path:
 
 
 def check_outputs(output: Path, features: Path, matches: Path | None,
-                  global_descriptors: Sequence[Path] = ()) -> None:
-    """Refuse output paths that are folders, lie under a file or are inputs, and a matches
-    path that exists but is not an HDF5 file."""
-    inputs = [features, matches, *global_descriptors]
+                  inputs: Sequence[Path | None] = ()) -> None:
+    """Refuse output paths that are folders, lie under a file, are inputs or lie inside an
+    input folder (`inputs`: the inputs besides `features`), and a matches path that exists
+    but is not an HDF5 file."""
     stem = Path(output).with_suffix("")
-    for flag, path in (("output", output), ("output", f"{stem}-pairs.txt"),
-                       ("output", f"{stem}-scores.txt")):
-        output_file(flag, path, inputs)
-    check_h5_output("matches", matches, [output, features, *global_descriptors])
+    for path in (output, f"{stem}-pairs.txt", f"{stem}-scores.txt"):
+        output_file("output", path, [features, matches, *inputs])
+    check_h5_output("matches", matches, [output, features, *inputs])
 
 
 def check_inputs(global_descriptors: Path | Sequence[Path], features: Path, output: Path,
                  num_candidates: int, max_queries: int | None, matcher: str | dict,
-                 matches: Path | None) -> list[Path]:
-    """The checks of `main` and `main_from_model` before any work; returns the descriptor
-    files as a list."""
+                 matches: Path | None, source: Path | None = None) -> list[Path]:
+    """The checks of `main` and `main_from_model` before any work, each input once (`source`:
+    the scene or model folder, which no output may lie in); returns the descriptor files as
+    a list."""
     if isinstance(global_descriptors, (str, Path)):
         global_descriptors = [global_descriptors]
     global_descriptors = [Path(p) for p in global_descriptors]
@@ -271,7 +270,7 @@ def check_inputs(global_descriptors: Path | Sequence[Path], features: Path, outp
         existing_file("global_descriptors", path)
     existing_file("features", features)
     check_outputs(output, features, default_matches(output, matcher) if matches is None
-                  else matches, global_descriptors)
+                  else matches, [*global_descriptors, source])
     return global_descriptors
 
 
@@ -293,13 +292,14 @@ def main(
     device: str | torch.device | None = None,
 ) -> Path:
     """Label the top `num_candidates` retrieved map images of every query, matching on
-    `device`; writes `output`. Arguments, sessions and files are checked before any matching."""
+    `device`; writes `output`. Arguments, files and sessions are checked once, before any
+    matching."""
     output = Path(output)
-    resolve_device(device)
+    device = resolve_device(device)
+    existing_dir("scene", scene)
     global_descriptors = check_inputs(global_descriptors, features, output, num_candidates,
-                                      max_queries, matcher, matches)
-    capture = Capture(scene)
-    queries, db = select_queries(capture, mode, map_session, query_sessions)
+                                      max_queries, matcher, matches, scene)
+    queries, db = select_queries(Capture(scene), mode, map_session, query_sessions)
     if max_queries is not None and max_queries < len(queries):
         keep = np.sort(np.random.default_rng(seed).choice(len(queries), max_queries, replace=False))
         queries = [queries[i] for i in keep]
@@ -423,10 +423,13 @@ def main_from_model(
     is a training query against the model's other images, minus its neighbouring frames
     (`neighbour_mask`, `exclude_frames`), and minus its whole sequence for the `isolated`
     images where the model has several sequences; matched on `device`; writes `output` in the
-    layout of `main`."""
+    layout of `main`. Arguments, files and the model are checked once, before any matching."""
+    device = resolve_device(device)
     matcher = matcher or default_matcher(device)
+    model_dir = None if isinstance(reference_sfm, pycolmap.Reconstruction) else reference_sfm
+    existing_dir("reference_sfm", model_dir)
     global_descriptors = check_inputs(global_descriptors, features, output, num_candidates,
-                                      max_queries, matcher, matches)
+                                      max_queries, matcher, matches, model_dir)
     positive("exclude_frames", exclude_frames, zero=True)
     names, cameras, poses = posed_model_images(reference_sfm)
     queries = model_queries(names, max_queries, seed)
@@ -476,37 +479,20 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 @command
 def cli(argv: Sequence[str] | None = None) -> Path:
-    """Entry point of `python -m gcsa_hloc.ground_truth`; bad input exits with one line.
-    Flags, paths, sessions and the model are checked before any matching starts."""
+    """Entry point of `python -m gcsa_hloc.ground_truth`; bad input exits with one line naming
+    its flag. It parses; `main` / `main_from_model` check every input once, before any
+    matching."""
     args = parse_args(argv)
-    positive("--num_candidates", args.num_candidates)
-    positive("--max_queries", args.max_queries)
-    positive("--exclude_frames", args.exclude_frames, zero=True)
-    resolve_device(args.device)
-    existing_dir("--scene", args.scene)
-    existing_dir("--reference_sfm", args.reference_sfm)
-    for path in args.global_descriptors:
-        existing_file("--global_descriptors", path)
-    existing_file("--features", args.features)
-    inputs = [args.features, *args.global_descriptors]
-    output_file("--output", args.output,
-                inputs + [args.matches, args.scene, args.reference_sfm])
-    check_h5_output("--matches", args.matches,
-                    inputs + [args.output, args.scene, args.reference_sfm])
-    if args.scene is not None:
-        capture = Capture(args.scene)
-        check_sessions(capture, [args.map_session], "--map_session")
-        if args.mode == "val":
-            check_sessions(capture, args.query_sessions, "--query_sessions")
-    if args.reference_sfm is not None:
-        return main_from_model(args.reference_sfm, args.global_descriptors, args.features,
-                               args.output, args.num_candidates, args.max_queries,
-                               args.matcher, args.matches, args.seed, args.exclude_frames,
-                               device=args.device)
-    return main(args.scene, args.global_descriptors, args.features, args.output, args.mode,
-                args.num_candidates, args.max_queries, args.matcher or "aliked+lightglue",
-                args.matches, args.seed, args.map_session, args.query_sessions,
-                device=args.device)
+    with as_flags(args):
+        if args.reference_sfm is not None:
+            return main_from_model(args.reference_sfm, args.global_descriptors, args.features,
+                                   args.output, args.num_candidates, args.max_queries,
+                                   args.matcher, args.matches, args.seed, args.exclude_frames,
+                                   device=args.device)
+        return main(args.scene, args.global_descriptors, args.features, args.output, args.mode,
+                    args.num_candidates, args.max_queries, args.matcher or "aliked+lightglue",
+                    args.matches, args.seed, args.map_session, args.query_sessions,
+                    device=args.device)
 
 
 def place_block(centres: np.ndarray, fraction: float, gap: float, seed: int

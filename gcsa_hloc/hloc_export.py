@@ -28,7 +28,7 @@ import pycolmap
 
 from . import logger
 from .capture import Capture, check_sessions
-from .errors import UserError, command, existing_dir, output_dir
+from .errors import UserError, as_flags, command, existing_dir, output_dir
 from .io import atomic_path, write_results
 from .triangulation import reconstruction_from_images
 
@@ -64,21 +64,21 @@ def main(
     overwrite: bool = False,
 ) -> Path:
     """Write the hloc layout of `scene` (module docstring) into `output`; returns `output`.
-    Unknown sessions (UnknownNameError), sessions without ground truth or posed images and
-    an output that must not be replaced (`check_output`) are refused before anything is
-    written."""
+    Each input is checked once, before anything is written: unknown sessions
+    (UnknownNameError) and an output that must not be replaced (`check_output`) also where
+    the export exists and is kept; sessions without ground truth or posed images."""
     output = Path(output)
     existing_dir("scene", scene)
     check_output("output", output, scene)
-    if (output / REFERENCE / "images.bin").exists() and (output / QUERY_GT).exists() \
-            and not overwrite:
-        logger.info("hloc export %s exists; nothing to do.", output)
-        return output
     capture = Capture(Path(scene))
     check_sessions(capture, [map_session], "map_session")
     if query_sessions is None:
         query_sessions = [s for s in capture.session_ids if s.startswith("query_val")]
     check_sessions(capture, query_sessions, "query_sessions")
+    if (output / REFERENCE / "images.bin").exists() and (output / QUERY_GT).exists() \
+            and not overwrite:
+        logger.info("hloc export %s exists; nothing to do.", output)
+        return output
     no_gt = [s for s in query_sessions if not capture.session(s).ground_truth_available()]
     if no_gt:
         raise UserError(f"Query session(s) {no_gt} of {scene} have no ground truth to export.")
@@ -105,7 +105,8 @@ def main(
 
 @command
 def cli(argv: Sequence[str] | None = None) -> Path:
-    """Entry point of `python -m gcsa_hloc.hloc_export`; bad input exits with one error line."""
+    """Entry point of `python -m gcsa_hloc.hloc_export`; bad input exits with one error line
+    naming its flag. It parses; `main` checks every input once."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--scene", type=Path, required=True, help="LaMAR scene (holds sessions/)")
     parser.add_argument("--output", type=Path, required=True, help="hloc dataset folder")
@@ -113,12 +114,9 @@ def cli(argv: Sequence[str] | None = None) -> Path:
     parser.add_argument("--query_sessions", nargs="+", help="default: every query_val* session")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
-    existing_dir("--scene", args.scene)
-    check_output("--output", args.output, args.scene)
-    capture = Capture(args.scene)
-    check_sessions(capture, [args.map_session], "--map_session")
-    check_sessions(capture, args.query_sessions or [], "--query_sessions")
-    return main(args.scene, args.output, args.map_session, args.query_sessions, args.overwrite)
+    with as_flags(args):
+        return main(args.scene, args.output, args.map_session, args.query_sessions,
+                    args.overwrite)
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from . import logger, triangulation
 from .capture import Capture, Trajectories, camera_from_params, check_sessions, write_trajectories
-from .errors import (FormatError, UnknownNameError, UserError, command, existing_dir,
+from .errors import (FormatError, UnknownNameError, UserError, as_flags, command, existing_dir,
                      existing_file, finite_float, output_file, positive)
 from .geometry import invert_pose
 from .io import (keypoint_counts, pairs_to_retrieval, read_keypoints, read_matches_flat,
@@ -396,7 +396,7 @@ def write_session_poses(prefix: Path, results: Mapping[str, dict], queries: Sequ
 
 def main(
     reference_sfm: Path | pycolmap.Reconstruction,
-    queries: Path | Sequence[Query],
+    queries: Path | Sequence[Query] | None,
     retrieval: Path,
     features: Path,
     matches: Path,
@@ -407,25 +407,37 @@ def main(
     seed: int = 0,
     covisibility_clustering: bool = False,
     cluster_by_rank: bool = False,
+    scene: Path | None = None,
+    query_sessions: Sequence[str] = (),
 ) -> Path:
     """Localize the queries against a triangulated model and write hloc results (+ LaMAR).
 
-    `queries` is an hloc query list with intrinsics or `Query` objects (e.g.
-    `queries_from_capture`); `retrieval` an hloc pairs file (query, map image). Inputs are
-    read and checked before any pose is estimated. `covisibility_clustering`, `cluster_by_rank`:
-    see `localize`.
+    `queries` is an hloc query list with intrinsics, `Query` objects, or None for the queries
+    of the LaMAR `query_sessions` of `scene` (`queries_from_capture`); `retrieval` an hloc
+    pairs file (query, map image). Every input is checked once, before any pose is estimated
+    or any file written. `covisibility_clustering`, `cluster_by_rank`: see `localize`.
     """
+    if (queries is None) == (scene is None) or (scene is not None and not query_sessions):
+        raise UserError("Give the queries (an hloc query list or Query objects), or a LaMAR "
+                        "scene with its query_sessions.")
+    model_dir = None if isinstance(reference_sfm, pycolmap.Reconstruction) else reference_sfm
+    query_list = queries if isinstance(queries, (str, Path)) else None
     positive("ransac_multiplier", ransac_multiplier)
+    existing_dir("reference_sfm", model_dir)
+    existing_file("queries", query_list)
+    existing_dir("scene", scene)
     for flag, path in (("retrieval", retrieval), ("features", features), ("matches", matches)):
         existing_file(flag, path)
-    inputs = [retrieval, features, matches, queries if isinstance(queries, (str, Path)) else None]
+    inputs = [retrieval, features, matches, query_list, model_dir, scene]
     output_file("results", results, inputs)
     output_file("lamar_output", lamar_output, inputs + [results])
+    if scene is not None:
+        queries = queries_from_capture(Capture(scene), query_sessions)
     rec = triangulation.load_model(reference_sfm)
     if not rec.num_images():
         raise UserError(f"The reference model {reference_sfm} has no image.")
-    if isinstance(queries, (str, Path)):
-        queries = read_queries_with_intrinsics(Path(queries))
+    if query_list is not None:
+        queries = read_queries_with_intrinsics(Path(query_list))
     if lamar_output is not None and any(q.timestamp is None for q in queries):
         raise UserError("LaMAR poses (lamar_output) need the queries of a LaMAR scene, not a "
                         "query list.")
@@ -469,38 +481,25 @@ def parser() -> argparse.ArgumentParser:
 
 @command
 def cli(argv: Sequence[str] | None = None) -> Path | pycolmap.Reconstruction:
-    """Entry point of `python -m gcsa_hloc.localize`; bad input exits with one error line.
-    Flags, paths, sessions and the model are checked before any work."""
+    """Entry point of `python -m gcsa_hloc.localize`; bad input exits with one error line
+    naming its flag. It parses; `main` (or `triangulation.run`) checks every input once,
+    before any work."""
     p = parser()
     args = p.parse_args(argv)
     if args.command == "triangulate":
         return triangulation.run(args)
-    inputs = [args.retrieval, args.features, args.matches]
-    for flag, path in zip(("--retrieval", "--features", "--matches"), inputs):
-        existing_file(flag, path)
     if (args.queries is None) == (args.scene is None):
         p.error("give either --queries or --scene with --query_sessions")
     if args.scene is not None and not args.query_sessions:
         p.error("--scene needs --query_sessions")
     if args.lamar_output is not None and args.queries is not None:
         p.error("--lamar_output needs --scene (LaMAR timestamps and devices)")
-    positive("--ransac_multiplier", args.ransac_multiplier)
-    existing_dir("--reference_sfm", args.reference_sfm)
-    existing_file("--queries", args.queries)
-    existing_dir("--scene", args.scene)
-    folders = [args.reference_sfm, args.scene]
-    output_file("--results", args.results, [*inputs, *folders, args.queries])
-    output_file("--lamar_output", args.lamar_output, [*inputs, *folders, args.results])
-    if args.scene is not None:
-        cap = Capture(args.scene)
-        check_sessions(cap, args.query_sessions, "--query_sessions")
-        queries = queries_from_capture(cap, args.query_sessions)
-    else:
-        queries = args.queries
-    return main(args.reference_sfm, queries, args.retrieval, args.features, args.matches,
-                args.results, args.ransac_multiplier, args.rig, args.lamar_output,
-                covisibility_clustering=args.covisibility_clustering,
-                cluster_by_rank=args.cluster_by_rank)
+    with as_flags(args):
+        return main(args.reference_sfm, args.queries, args.retrieval, args.features,
+                    args.matches, args.results, args.ransac_multiplier, args.rig,
+                    args.lamar_output, covisibility_clustering=args.covisibility_clustering,
+                    cluster_by_rank=args.cluster_by_rank, scene=args.scene,
+                    query_sessions=args.query_sessions or ())
 
 
 if __name__ == "__main__":

@@ -7,8 +7,10 @@ import logging
 import os
 import re
 import shutil
+from collections import Counter
 from functools import lru_cache
 from pathlib import Path
+from typing import Callable
 
 import h5py
 import numpy as np
@@ -367,6 +369,42 @@ def test_the_good_commands_work(module, command, output, good, tmp_path):
     """The command lines that the cases break one flag at a time."""
     importlib.import_module(module).cli([str(a) for a in command(good, tmp_path)])
     assert output is None or (tmp_path / output).exists()
+
+
+# The checks a step's module calls on its inputs, by the names it imports them under.
+CHECKS = ("check_sessions", "existing_file", "existing_dir", "output_file", "output_dir",
+          "positive", "check_h5_output", "check_output", "check_matcher", "resolve_device")
+
+
+def spy(check: Callable, name: str, calls: list) -> Callable:
+    """`check`, recording what each call is about in `calls`: the check and its first two
+    arguments (a flag and its value, or the scene and a session list), a flag without its
+    `--`."""
+    def checked(*args, **kwargs):
+        calls.append((name, *(a.removeprefix("--") if isinstance(a, str) else
+                              tuple(a) if isinstance(a, (list, tuple)) else str(a)
+                              for a in args[:2])))
+        return check(*args, **kwargs)
+    return checked
+
+
+@pytest.mark.parametrize("module, command, sessions", [
+    (GT, gt, [("map",), ("query_val_phone", "query_val_hololens")]),
+    (LOC, loc, [("query_val_hololens", "query_val_phone")]),
+    (EXPORT, export, [("map",), ("query_val_hololens", "query_val_phone")])],
+    ids=["ground_truth", "localize", "hloc_export"])
+def test_a_command_line_checks_each_input_once(module, command, sessions, good, tmp_path,
+                                               monkeypatch):
+    """The CLI parses, `main` checks: one good run checks each session list, path, count,
+    conf and device once."""
+    step = importlib.import_module(module)
+    calls = []
+    for name in CHECKS:
+        if hasattr(step, name):
+            monkeypatch.setattr(step, name, spy(getattr(step, name), name, calls))
+    step.cli([str(a) for a in command(good, tmp_path)])
+    assert [c[2] for c in calls if c[0] == "check_sessions"] == sessions
+    assert [c for c, n in Counter(calls).items() if n > 1] == []
 
 
 @pytest.mark.parametrize("case", CASES, ids=lambda c: c.id)
