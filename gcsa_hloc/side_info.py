@@ -41,9 +41,7 @@ from .io import opened_h5, read_model, write_h5
 
 DELTA_MAX = 500.0  # metres; radio sources not observed
 QUERY_POSES = ("none", "prior", "gt")
-# how `load_side_info` reads a file, in the identity of what is computed from one (a training,
-# re-ranked pairs): results read from float32 poses are recomputed
-READ_AS = {"poses": "float64"}
+WINDOW_S = 10.0  # seconds of radio measurements around an image (before it, for queries)
 
 
 @dataclass
@@ -126,7 +124,7 @@ def _ranges(starts: np.ndarray, counts: np.ndarray) -> np.ndarray:
 
 def radio_descriptors(
     records: Sequence[ImageRecord], past_only: np.ndarray, radios: RadioMeasurements,
-    vocabulary: Sequence[str], window_s: float = 10.0,
+    vocabulary: Sequence[str], window_s: float = WINDOW_S,
 ) -> np.ndarray:
     """Radio descriptors (N, V) float32 of images from the radios of their own subsessions."""
     n, vocab = len(records), np.asarray(vocabulary, dtype=str)
@@ -229,7 +227,7 @@ def main(
     output: Path,
     sessions: Sequence[str] | None = None,
     db_model: Path | None = None,
-    window_s: float = 10.0,
+    window_s: float = WINDOW_S,
     query_poses: str = "none",
     shuffle_query_radio: int | None = None,
 ) -> Path:
@@ -394,7 +392,7 @@ def cli(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--output", type=Path, required=True)
     parser.add_argument("--sessions", nargs="+", help="session ids (default: all)")
     parser.add_argument("--db_model", type=Path, help="COLMAP model with database poses")
-    parser.add_argument("--window_s", type=finite_float, default=10.0)
+    parser.add_argument("--window_s", type=finite_float, default=WINDOW_S)
     parser.add_argument("--query_poses", choices=QUERY_POSES, default="none")
     parser.add_argument("--shuffle_query_radio", type=int, metavar="SEED",
                         help="negative control: permute the query images' radio among them")

@@ -7,18 +7,24 @@ scene's images and metadata, a user's checkpoint) is the digest of its content, 
 another step's output is that step's own identity. So a changed input recomputes exactly the
 steps that depend on it, and a different scene in a folder of the same name shares nothing.
 Content digests are cached by (size, mtime, inode), so an unchanged file is not read twice.
+The key also holds the step's version (`VERSIONS`), so a change of algorithm that changes a
+step's outputs, once its version is bumped, never reuses what the old code wrote.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+from contextlib import nullcontext
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, ContextManager, Iterable, Mapping, Sequence
 
 from . import logger
 from .io import atomic_path, clean_temporaries
 
 CONFIGURATION = "configuration.json"
+# Bump a step's version when a change of its code changes what it writes.
+VERSIONS = {"features": 1, "global": 1, "side_info": 1, "pairs": 1, "matches": 1, "sfm": 1,
+            "labels": 1, "train": 1, "localization": 1}
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
 CHUNK = 1 << 20
 
@@ -97,10 +103,13 @@ class Step:
     """One step's output folder, named by its conf and the identities of its inputs."""
 
     def __init__(self, root: Path, name: str, label: str, conf: Any, inputs: dict[str, Any],
-                 digests: DigestCache | None = None):
+                 digests: DigestCache | None = None, folder: Path | None = None):
         self.name, self.label, self.conf, self.inputs = name, label, conf, inputs
-        self.key = stable_hash({"step": name, "conf": conf, "inputs": inputs})
-        self.dir = Path(root) / name / f"{label}-{self.key}".replace("/", "-")
+        self.version = VERSIONS[name]
+        self.key = stable_hash({"step": name, "version": self.version, "conf": conf,
+                                "inputs": inputs})
+        self.dir = Path(folder) if folder is not None else (
+            Path(root) / name / f"{label}-{self.key}".replace("/", "-"))
         self.digests = digests if digests is not None else DigestCache(None)
 
     @property
@@ -112,8 +121,8 @@ class Step:
         return self.dir / filename
 
     def configuration(self) -> dict:
-        return {"step": self.name, "label": self.label, "key": self.key, "conf": self.conf,
-                "inputs": self.inputs}
+        return {"step": self.name, "version": self.version, "label": self.label, "key": self.key,
+                "conf": self.conf, "inputs": self.inputs}
 
     def outputs(self) -> list[Path]:
         """The files a finished step vouches for: all but hidden ones, its configuration and
@@ -178,15 +187,49 @@ class Step:
 class Steps:
     """The steps of one outputs root, with the digest cache of the files they read."""
 
-    def __init__(self, root: Path | str):
+    def __init__(self, root: Path | str,
+                 timer: Callable[[str], ContextManager] = lambda what: nullcontext()):
         self.root = Path(root)
         self.digests = DigestCache(self.root / ".digests.json")
+        self.timer = timer  # `with timer(what):` around the work of each step that runs
 
     def step(self, name: str, label: str, conf: Any, **inputs: Any) -> Step:
         """The step `name` for this conf and these input identities (its folder is created)."""
+        return self._step(name, label, conf, inputs, None)
+
+    def at(self, folder: Path, name: str, conf: Any, **inputs: Any) -> Step:
+        """The step `name` of a command whose user names its output folder (e.g. `python -m
+        gcsa_hloc.train --output`): keyed as any step, but in `folder` whatever its key."""
+        return self._step(name, Path(folder).name, conf, inputs, folder)
+
+    def _step(self, name: str, label: str, conf: Any, inputs: dict[str, Any],
+              folder: Path | None) -> Step:
         inputs = {k: (v.identity if isinstance(v, Step) else v) for k, v in inputs.items()}
         self.digests.save()  # the digests of this step's inputs survive a kill of the step
-        return Step(self.root, name, label, conf, inputs, self.digests).begin()
+        return Step(self.root, name, label, conf, inputs, self.digests, folder).begin()
+
+    def run(self, name: str, label: str, fn: Callable[..., Any], conf: Any, *, what: str,
+            inputs: Mapping[str, Any], outputs: Mapping[str, str],
+            given: Mapping[str, Any] | None = None, conf_as: str | None = "conf",
+            step_as: str | None = None, append: bool = False,
+            also_writes: Sequence[Step] = ()) -> Step:
+        """The step `name` keyed by its version, `conf` and `inputs` (identities or Steps), run
+        unless it is done and finished: `fn(**given, **{arg: step / file of outputs},
+        conf_as=conf)`, or `**conf` with `conf_as` None. So the function receives exactly the
+        conf that keys it; `given` holds what the inputs already determine (their paths, the
+        image names of a keyed session) and the device. `append`: the function always runs, as
+        it adds only what is missing to its files; `also_writes`: steps whose files it adds to,
+        finished with it; `step_as`: the argument that receives the Step itself (a training
+        keys its checkpoints by it)."""
+        step = self.step(name, label, conf, **inputs)
+        if append or not step.done:
+            kwargs = {**(given or {}), **{arg: step / f for arg, f in outputs.items()},
+                      **({step_as: step} if step_as else {})}
+            with self.timer(what):
+                fn(**kwargs, **(conf if conf_as is None else {conf_as: conf}))
+        for other in also_writes:
+            other.finish()
+        return step.finish()
 
     def file(self, path: Path | str | None) -> str | None:
         """Identity of an outside file (its content), None for None."""

@@ -12,15 +12,17 @@ validation mAP@10 kept as `best.pt`. Output folder:
     <output>/stage1/epoch_001.pt ... best.pt last.pt   (W only: a zero-layer GCSA)
     <output>/stage2/epoch_001.pt ... best.pt last.pt
     <output>/gcsa.pt                                    (= stage2/best.pt; csa.pt for CSA)
-`last.pt` also holds the optimizer and scheduler states and the history. Every checkpoint
-records the identity (content digests) of the labels, descriptors and side info it was trained
-on: a rerun with the same conf and data resumes after the last finished epoch, one with other
-conf or data trains anew (`--resume` makes that an error). Every epoch reseeds torch from (seed, stage, epoch,
-rank) and the sampler shuffles from (seed, epoch), so a resumed run ends in the same state as
-an uninterrupted one without storing RNG states.
+`last.pt` also holds the optimizer and scheduler states and the history. A training is a step
+of `gcsa_hloc.steps`: the pipeline's, or one in `<output>` keyed by the conf and the content of
+the labels, descriptors, side info and stage-1 checkpoint (`configuration.json`). Every
+checkpoint records that step's key: a finished step is not trained again, a rerun of the same
+key resumes after the last finished epoch, one of another key trains anew (`--resume` makes
+that an error). Every epoch reseeds torch from (seed, stage, epoch, rank) and the sampler
+shuffles from (seed, epoch), so a resumed run ends in the same state as an uninterrupted one
+without storing RNG states.
 
 The conf is a flat dict (`train_conf.CONFS`, one flag per entry, stored as such in every
-checkpoint); `main` resolves it once into a typed `train_conf.TrainConf` and passes that down.
+checkpoint); `main` merges it over `train_conf.default_conf` and validates it once.
 Every conf entry, path and file is checked before the first model is built (a user error
 names the flag, file or image; `train_inputs`). An affinity whose side information no labelled image has (the
 radio of a scene without WiFi/BT) is dropped with one warning: the model trains on the rest.
@@ -37,7 +39,7 @@ import json
 import math
 import shutil
 import zlib
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -57,10 +59,10 @@ from .io import atomic_path
 from .labels import Split, Table, load_table
 from .loss import CSALoss, ap_loss
 from .model import GCSA, read_checkpoint, save_checkpoint
-from .train_conf import CONFS, TrainConf, add_conf_arguments, conf_from_args
+from .train_conf import CONFS, add_conf_arguments, check_conf, conf_from_args
+from .steps import Step, Steps
 from .train_inputs import (absent_side_information, check_descriptor_conf,
-                           check_h5_images, check_output, data_identity, labelled_images,
-                           read_labels)
+                           check_h5_images, check_output, labelled_images, read_labels)
 
 METHODS = ("gcsa", "csa")
 
@@ -197,11 +199,11 @@ def _path_within(path: Path | None, root: Path) -> str | None:
 
 @dataclass
 class Training:
-    """What every stage of one training shares: the resolved conf, the data, the processes,
+    """What every stage of one training shares: the checked conf, the data, the processes,
     the entries every checkpoint records (`train_conf` among them) and how existing
     checkpoints are treated."""
 
-    conf: TrainConf
+    conf: dict
     table: Table
     train: Split
     val: Split
@@ -215,14 +217,14 @@ def run_stage(run: Training, stage: Stage, objective: Objective, out_dir: Path, 
     """Train one stage, resuming from out_dir/last.pt if that comes from the same conf and
     data (else training anew; an error with `resume`); returns out_dir/best.pt. `extra`:
     entries of this stage's checkpoints besides those of `run.extra`."""
-    conf, d, name, affinities = run.conf.runtime, run.d, stage.name, stage.affinities
+    conf, d, name, affinities = run.conf, run.d, stage.name, stage.affinities
     model: GCSA = objective.model
     rows = training_rows(run.train, model.K)
-    loader = make_loader(rows, conf.batch_size, d, conf.seed)
+    loader = make_loader(rows, conf["batch_size"], d, conf["seed"])
     net = wrap(objective, d)
     params = [p for p in objective.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=conf.lr, weight_decay=stage.weight_decay)
-    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, conf.lr_decay)
+    optimizer = torch.optim.Adam(params, lr=conf["lr"], weight_decay=stage.weight_decay)
+    scheduler = torch.optim.lr_scheduler.ExponentialLR(optimizer, conf["lr_decay"])
     extra = {**run.extra, **extra}
     signature = {"conf": extra["train_conf"], "stage": name, **extra}
     last, best_path = out_dir / "last.pt", out_dir / "best.pt"
@@ -246,16 +248,16 @@ def run_stage(run: Training, stage: Stage, objective: Objective, out_dir: Path, 
         history = ckpt["history"]
         if start < stage.epochs and d.rank == 0:
             logger.info(f"Resuming {name} after epoch {start} from {last}.")
-    amp = conf.amp and d.device.type == "cuda"
+    amp = conf["amp"] and d.device.type == "cuda"
     for epoch in range(start, stage.epochs):
-        torch.manual_seed(conf.seed + zlib.crc32(f"{name}/{epoch}/{d.rank}".encode()))
+        torch.manual_seed(conf["seed"] + zlib.crc32(f"{name}/{epoch}/{d.rank}".encode()))
         loader.sampler.set_epoch(epoch)
         net.train()
         total, steps = torch.zeros((), device=d.device), 0
         for batch in tqdm(loader, desc=f"{name} epoch {epoch + 1}", disable=d.rank != 0):
             desc, affs, labels = batch_inputs(
                 run.table, run.train, batch, model.K, affinities, stage.radio_dropout,
-                run.conf.affinity_conf, stage.query_radio_dropout,
+                conf["affinity_conf"], stage.query_radio_dropout,
             )
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
                 loss = net(desc, affs, labels)
@@ -271,10 +273,10 @@ def run_stage(run: Training, stage: Stage, objective: Objective, out_dir: Path, 
             steps += 1
         scheduler.step()
         # with average_epochs only the averaged epochs are validated: no epoch is selected
-        validated = not conf.average_epochs or epoch >= stage.epochs - conf.average_epochs
+        validated = not conf["average_epochs"] or epoch >= stage.epochs - conf["average_epochs"]
         if d.rank == 0:
-            metrics = validate(model, run.table, run.val, affinities, conf.val_batch_size,
-                               run.conf.affinity_conf) if validated else {}
+            metrics = validate(model, run.table, run.val, affinities, conf["val_batch_size"],
+                               conf["affinity_conf"]) if validated else {}
             entry = {"epoch": epoch + 1, "loss": float(total) / max(steps, 1), **metrics}
             history.append(entry)
             logger.info(f"{name} epoch {epoch + 1}/{stage.epochs}: loss {entry['loss']:.4f}"
@@ -291,7 +293,7 @@ def run_stage(run: Training, stage: Stage, objective: Objective, out_dir: Path, 
                 best_val_map10=best, best_epoch=best_epoch, objective=objective.state_dict(),
                 optimizer=optimizer.state_dict(), scheduler=scheduler.state_dict(),
             )
-    if d.rank == 0 and conf.average_epochs:
+    if d.rank == 0 and conf["average_epochs"]:
         best_path = average_epochs(run, stage, model, out_dir, extra)
     elif d.rank == 0:
         logger.info(f"{name}: best val mAP@10 {100 * best:.2f} (epoch {best_epoch}), {best_path}")
@@ -304,13 +306,13 @@ def average_epochs(run: Training, stage: Stage, model: GCSA, out_dir: Path, extr
     """out_dir/averaged.pt: the mean of the weights of the stage's last `average_epochs` epoch
     checkpoints, validated; retraining then lands on a model of the same quality where the
     best single epoch of a noisy validation curve varies from seed to seed."""
-    k = min(run.conf.runtime.average_epochs, stage.epochs)
+    k = min(run.conf["average_epochs"], stage.epochs)
     epochs = range(stage.epochs - k + 1, stage.epochs + 1)
     states = [read_checkpoint(out_dir / f"epoch_{e:03d}.pt")["model"] for e in epochs]
     model.load_state_dict({key: (sum(s[key].double() for s in states) / k).to(value.dtype)
                            for key, value in states[0].items()})
     metrics = validate(model, run.table, run.val, stage.affinities,
-                       run.conf.runtime.val_batch_size, run.conf.affinity_conf)
+                       run.conf["val_batch_size"], run.conf["affinity_conf"])
     path = save_checkpoint(out_dir / "averaged.pt", model, stage.affinities, **extra,
                            epoch=stage.epochs, averaged_epochs=list(epochs),
                            val_map10=metrics["mAP@10"], val_metrics=metrics)
@@ -321,13 +323,14 @@ def average_epochs(run: Training, stage: Stage, model: GCSA, out_dir: Path, extr
 
 def train_csa(run: Training, input_dim: int, output: Path) -> Path:
     """The CSA baseline: one stage on the raw descriptors, no side information, CSA's loss."""
-    s2, rt = run.conf.stage2, run.conf.runtime
-    torch.manual_seed(rt.seed)  # model initialisation
-    model = GCSA.csa(input_dim, s2.output_dim, K=s2.K, L=s2.L, num_layers=s2.num_layers,
-                     num_heads=s2.num_heads, attn_dropout_p=s2.attn_dropout)
-    loss = CSALoss(s2.output_dim, s2.L + 1, run.conf.csa.temperature, run.conf.csa.alpha)
-    stage = Stage("csa", affinities=(), weight_decay=s2.weight_decay, epochs=s2.epochs)
-    return run_stage(run, stage, Objective(model, rt.num_bins, rt.self_positive, loss),
+    conf = run.conf
+    torch.manual_seed(conf["seed"])  # model initialisation
+    model = GCSA.csa(input_dim, conf["output_dim"], K=conf["K"], L=conf["L"],
+                     num_layers=conf["num_layers"], num_heads=conf["num_heads"],
+                     attn_dropout_p=conf["attn_dropout"])
+    loss = CSALoss(conf["output_dim"], conf["L"] + 1, conf["csa_temperature"], conf["csa_alpha"])
+    stage = Stage("csa", affinities=(), weight_decay=conf["weight_decay"], epochs=conf["epochs"])
+    return run_stage(run, stage, Objective(model, conf["num_bins"], conf["self_positive"], loss),
                      output / "csa")
 
 
@@ -335,33 +338,36 @@ def train_gcsa(run: Training, input_dim: int, output: Path, stage1_checkpoint: P
                w_ckpt: dict | None) -> Path:
     """GCSA: W (stage 1, unless `stage1_checkpoint` gives it or it is the identity), then the
     affinity projection and the GNN with W frozen (stage 2)."""
-    s1, s2, rt = run.conf.stage1, run.conf.stage2, run.conf.runtime
-    torch.manual_seed(rt.seed)  # model initialisation
-    w_state, proj_dim = {}, input_dim if s1.proj_dim is None else s1.proj_dim
+    conf = run.conf
+    torch.manual_seed(conf["seed"])  # model initialisation
+    w_state, proj_dim = {}, input_dim if conf["proj_dim"] is None else conf["proj_dim"]
     if stage1_checkpoint is None and proj_dim == input_dim:
         logger.info(f"proj_dim = descriptor dim {input_dim}: W is the identity, no stage 1.")
     elif stage1_checkpoint is None:
         # zero layers and K1+1 = output_dim: only W has parameters
-        w = GCSA(input_dim, proj_dim, output_dim=s1.K1 + 1, K=s1.K1, L=s1.K1, num_layers=0,
-                 num_heads=1, aff_dim=0, input_dropout_p=s1.input_dropout)
-        stage1 = Stage("stage1", affinities=(), weight_decay=s1.weight_decay, epochs=s1.epochs)
-        stage1_checkpoint = run_stage(run, stage1, Objective(w, rt.num_bins, rt.self_positive),
-                                      output / "stage1")
+        K1 = conf["K1"]
+        w = GCSA(input_dim, proj_dim, output_dim=K1 + 1, K=K1, L=K1, num_layers=0, num_heads=1,
+                 aff_dim=0, input_dropout_p=conf["input_dropout1"])
+        stage1 = Stage("stage1", affinities=(), weight_decay=conf["weight_decay1"],
+                       epochs=conf["epochs1"])
+        stage1_checkpoint = run_stage(
+            run, stage1, Objective(w, conf["num_bins"], conf["self_positive"]), output / "stage1")
     if stage1_checkpoint is not None:  # given (read by main) or trained just now
         w_ckpt = w_ckpt or read_checkpoint(stage1_checkpoint)
         proj_dim = w_ckpt["proj_dim"]
         w_state = {k: v for k, v in w_ckpt["model"].items() if k.startswith("input_proj.")}
-    torch.manual_seed(rt.seed)
-    affinities = run.conf.affinities
-    model = GCSA(input_dim, proj_dim, s2.output_dim, K=s2.K, L=s2.L, num_layers=s2.num_layers,
-                 num_heads=s2.num_heads, aff_dim=affinity_dim(affinities, s2.L),
-                 input_dropout_p=s2.input_dropout, attn_dropout_p=s2.attn_dropout,
-                 num_members=s2.ensemble)
+    torch.manual_seed(conf["seed"])
+    affinities = tuple(conf["affinities"])
+    model = GCSA(input_dim, proj_dim, conf["output_dim"], K=conf["K"], L=conf["L"],
+                 num_layers=conf["num_layers"], num_heads=conf["num_heads"],
+                 aff_dim=affinity_dim(affinities, conf["L"]),
+                 input_dropout_p=conf["input_dropout"], attn_dropout_p=conf["attn_dropout"],
+                 num_members=conf["ensemble"])
     model.load_state_dict(w_state, strict=False)
     model.input_proj.requires_grad_(False)
-    stage2 = Stage("stage2", affinities, s2.weight_decay, s2.epochs, s2.radio_dropout,
-                   s2.query_radio_dropout)
-    return run_stage(run, stage2, Objective(model, rt.num_bins, rt.self_positive),
+    stage2 = Stage("stage2", affinities, conf["weight_decay"], conf["epochs"],
+                   conf["radio_dropout"], conf["query_radio_dropout"])
+    return run_stage(run, stage2, Objective(model, conf["num_bins"], conf["self_positive"]),
                      output / "stage2", stage1=_path_within(stage1_checkpoint, output))
 
 
@@ -378,19 +384,21 @@ def main(
     device: str | None = None,
     overwrite: bool = False,
     resume: bool = False,
+    step: Step | None = None,
 ) -> Path:
     """Train GCSA (stage 1 then 2) or CSA into `output`; returns the final checkpoint path.
 
-    `conf` is a flat training conf (`train_conf.CONFS`), resolved and validated here once. The
-    checkpoints record it and the identity (content digests) of the labels, descriptors and
-    side information: an existing final checkpoint of the same conf and data is returned as it
-    is, an interrupted training of them is resumed, and anything else trains anew (with
-    `resume`: an error instead)."""
+    `conf` is a flat training conf (`train_conf.CONFS`), merged over the defaults and validated
+    here once (`train_conf.check_conf`). `step`: the pipeline step this training is, which its
+    caller runs and finishes; without it the training is a step at `output`, keyed by the conf
+    and the content of its inputs, returned as it is when it finished before. Either way the
+    checkpoints record the step's key: an interrupted training of the same key is resumed, and
+    anything else trains anew (with `resume`: an error instead)."""
     if method not in METHODS:
         raise UnknownNameError(f"--method: unknown method {method!r}; choose gcsa or csa.")
-    conf = TrainConf.from_flat(conf)
+    conf = check_conf(conf)
     output, val, global_descriptors = Path(output), list(val), list(global_descriptors)
-    affinities = [] if method == "csa" else list(conf.affinities)
+    affinities = [] if method == "csa" else list(conf["affinities"])
     if affinities and side_info is None:
         raise UserError(f"Affinities {affinities} need --side_info (or pass --affinities without "
                         "names: visual only).")
@@ -413,14 +421,13 @@ def main(
     if affinities:
         dropped = absent_side_information(affinities, table.side, side_info)
         affinities = [a for a in affinities if a not in dropped]
-        conf = replace(conf, affinities=tuple(affinities))
+        conf = {**conf, "affinities": affinities}
         side_info = side_info if affinities else None
     train_split, val_split = splits[0], Split.concat(splits[1:])
     descriptor_conf = {**(descriptor_conf or {}), "dim": int(table.desc.shape[1])}
     if w_ckpt is not None:
         check_descriptor_conf(w_ckpt, Path(stage1_checkpoint), descriptor_conf)
-    s1, s2 = conf.stage1, conf.stage2
-    need = max(s2.K, s1.K1 if method == "gcsa" else 0)
+    need = max(conf["K"], conf["K1"] if method == "gcsa" else 0)
     if not (val_split.num_pos > 0).any():
         raise UserError(f"No query of {val_split.path} has a relevant image: nothing to validate.")
     for s in (train_split, val_split):
@@ -429,31 +436,34 @@ def main(
                 f"{s.path} has {s.candidates.shape[1]} candidates per query, the conf needs "
                 f"K = {need}: lower --K/--K1 or label more candidates."
             )
-    stage1_runs = method == "gcsa" and stage1_checkpoint is None and s1.proj_dim not in (
+    stage1_runs = method == "gcsa" and stage1_checkpoint is None and conf["proj_dim"] not in (
         None, descriptor_conf["dim"])
-    for K in {s2.K, *([s1.K1] if stage1_runs else [])}:
+    for K in {conf["K"], *([conf["K1"]] if stage1_runs else [])}:
         training_rows(train_split, K)
-    if conf.runtime.batch_size % d.world:
-        raise UserError(f"--batch_size {conf.runtime.batch_size} is not divisible by {d.world} "
+    if conf["batch_size"] % d.world:
+        raise UserError(f"--batch_size {conf['batch_size']} is not divisible by {d.world} "
                         "processes.")
-    identity = data_identity(train, val, global_descriptors, side_info, output / ".digests.json")
-    stored = conf.flat()  # what every checkpoint records as its train_conf
+    own = step is None
+    if own:
+        steps = Steps(output)
+        step = steps.at(output, "train", {"conf": conf, "method": method,
+                                          "descriptor_conf": descriptor_conf},
+                        train=steps.file(train), val=[steps.file(v) for v in val],
+                        global_descriptors=[steps.file(g) for g in global_descriptors],
+                        side_info=steps.file(side_info),
+                        stage1_checkpoint=steps.file(stage1_checkpoint))
+        if step.done and final.exists() and not overwrite:
+            logger.info(f"{final} exists with the same conf and data; nothing to do.")
+            return final
+    if resume and final.exists() and read_checkpoint(final).get("step_key") != step.key:
+        raise UserError(f"Cannot resume into {output}: {final} was trained with another "
+                        "conf or on other data; drop --resume to train anew.")
     extra = dict(descriptor_conf=descriptor_conf, reranker=method,
-                 affinity_conf=stored["affinity_conf"] if affinities else {},
-                 data_identity=identity, train_conf=stored)
+                 affinity_conf=conf["affinity_conf"] if affinities else {},
+                 step_key=step.key, train_conf=conf)
     if d.rank == 0:
         base = retrieval_metrics(val_split.labels.cpu(), val_split.num_pos.cpu())
         logger.info(f"{val_split.path}: val mAP@10 without re-ranking {100 * base['mAP@10']:.2f}")
-    if final.exists() and not overwrite:
-        ckpt = read_checkpoint(final)
-        if (ckpt.get("train_conf") == stored and ckpt.get("descriptor_conf") == descriptor_conf
-                and ckpt.get("data_identity") == identity):
-            logger.info(f"{final} exists with the same conf and data; nothing to do.")
-            return final
-        if resume:
-            raise UserError(f"Cannot resume into {output}: {final} was trained with another "
-                             "conf or on other data; drop --resume to train anew.")
-        logger.info(f"{final} was trained with another conf or on other data: training anew.")
     run = Training(conf, table, train_split, val_split, d, extra, overwrite, resume)
     if method == "csa":
         best = train_csa(run, descriptor_conf["dim"], output)
@@ -462,6 +472,8 @@ def main(
     if d.rank == 0:
         _copy(best, final)
         logger.info(f"Wrote {final}.")
+        if own:
+            step.finish()
     if d.world > 1:
         dist.barrier()
         dist.destroy_process_group()

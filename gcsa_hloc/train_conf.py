@@ -1,24 +1,23 @@
-"""Training confs: the named flat confs and their typed parts.
+"""Training confs: hloc-style flat dicts, a user's conf merged over `default_conf`.
 
-A training conf is written, passed between steps and stored as one flat dict: the named
-`CONFS`, one CLI flag per entry (`--K1`, `--epochs`, ...), the `train_conf` of a checkpoint
-and the key of the pipeline's training step. `train.main` resolves it once into a `TrainConf`
-(validated, split into what stage 1, stage 2, CSA and the optimisation read) and passes that
-down; `TrainConf.flat()` gives the stored form back, entry for entry and in the same order.
+A training conf is one flat dict everywhere: the named `CONFS`, one CLI flag per entry
+(`--K1`, `--epochs`, ...), what the training code reads (`conf["K1"]`), the `train_conf` of a
+checkpoint and the key of the pipeline's training step. `check_conf` merges a conf over
+`default_conf` and validates it, once, in `train.main`.
 """
 from __future__ import annotations
 
 import argparse
 import copy
 import json
-from dataclasses import dataclass, fields
 from typing import Any
 
 from .affinity import AFFINITIES, check_names
 from .affinity import check_conf as check_affinity_conf
 from .errors import UserError, about, finite_float, positive
 
-_PAPER = dict(
+# the paper's LaMAR conf; its order is the order of the entries of every merged conf
+default_conf: dict[str, Any] = dict(
     affinities=["positional-db", "radio"],
     affinity_conf={},  # overrides of affinity.DEFAULT_CONF (FoV radius, ...); LaMAR defaults
     # stage 1: W alone
@@ -38,9 +37,9 @@ _PAPER = dict(
     csa_temperature=2.0, csa_alpha=0.5,
 )
 CONFS: dict[str, dict[str, Any]] = {
-    "lamar": _PAPER,
+    "lamar": default_conf,
     "msls": {
-        **_PAPER, "affinities": ["positional-db", "heading"],
+        **default_conf, "affinities": ["positional-db", "heading"],
         "affinity_conf": {"radius": 50.0, "max_dz": None}, "K": 319, "L": 127,
         "output_dim": 768, "num_heads": 12, "input_dropout": 0.2, "attn_dropout": 0.2,
         "radio_dropout": 0.0, "weight_decay": 0.0, "epochs": 5,
@@ -49,7 +48,7 @@ CONFS: dict[str, dict[str, Any]] = {
     # map of a few hundred images a learned W memorises the map and, frozen, costs stage 2 its
     # accuracy (docs/training-stability.md); stage 2 is regularised harder (weight decay 0.05).
     "cpu": {
-        **_PAPER, "proj_dim": None, "K1": 64, "epochs1": 6,
+        **default_conf, "proj_dim": None, "K1": 64, "epochs1": 6,
         "K": 63, "L": 63, "output_dim": 128, "num_heads": 4,
         "input_dropout": 0.2, "attn_dropout": 0.2, "radio_dropout": 0.3, "weight_decay": 0.05,
         "query_radio_dropout": 0.15, "epochs": 14, "lr": 1e-3, "amp": False,
@@ -60,116 +59,19 @@ CONFS: dict[str, dict[str, Any]] = {
     # maps of under ~100 images (the tiny preset: 27 training queries) on the CPU: the cpu conf
     # with small batches and enough epochs to converge, still seconds
     "small": {
-        **_PAPER, "proj_dim": None, "K1": 64, "epochs1": 6,
+        **default_conf, "proj_dim": None, "K1": 64, "epochs1": 6,
         "K": 15, "L": 15, "output_dim": 64, "num_heads": 4,
         "input_dropout": 0.2, "attn_dropout": 0.2, "radio_dropout": 0.3, "weight_decay": 0.05,
         "query_radio_dropout": 0.15, "epochs": 40, "batch_size": 8, "lr": 1e-3, "amp": False,
         "average_epochs": 5, "ensemble": 3,
     },
     "tiny": {  # tests and smoke runs on the tiny synthetic preset: seconds, not minutes
-        **_PAPER, "K1": 15, "proj_dim": 64, "epochs1": 2,
+        **default_conf, "K1": 15, "proj_dim": 64, "epochs1": 2,
         "K": 15, "L": 15, "output_dim": 32, "num_heads": 2,
         "input_dropout": 0.1, "attn_dropout": 0.1, "radio_dropout": 0.3, "weight_decay": 1e-4,
         "query_radio_dropout": 0.15, "epochs": 3, "lr": 1e-3, "amp": False,
     },
 }
-
-
-@dataclass(frozen=True)
-class Stage1Conf:
-    """Stage 1: the projection W alone, a zero-layer GCSA over the top K1 candidates
-    (proj_dim None or the descriptor dimension: W is the identity and stage 1 is skipped)."""
-
-    K1: int
-    proj_dim: int | None
-    input_dropout: float
-    weight_decay: float
-    epochs: int
-
-
-@dataclass(frozen=True)
-class Stage2Conf:
-    """Stage 2 (and CSA's one stage): the GNN over the top K candidates, W frozen."""
-
-    K: int
-    L: int
-    output_dim: int
-    num_heads: int
-    num_layers: int
-    input_dropout: float
-    attn_dropout: float
-    radio_dropout: float
-    weight_decay: float
-    epochs: int
-    query_radio_dropout: float
-    ensemble: int
-
-
-@dataclass(frozen=True)
-class RuntimeConf:
-    """Optimisation, batching and seeding, shared by every stage."""
-
-    lr: float
-    lr_decay: float
-    batch_size: int
-    num_bins: int
-    self_positive: bool
-    amp: bool
-    seed: int
-    val_batch_size: int
-    average_epochs: int
-
-
-@dataclass(frozen=True)
-class CSAConf:
-    """The CSA baseline's loss: temperature of the contrastive part and its weight."""
-
-    temperature: float
-    alpha: float
-
-
-@dataclass(frozen=True)
-class TrainConf:
-    """A resolved training conf: the side affinities (and their conf) and one part per stage."""
-
-    affinities: tuple[str, ...]
-    affinity_conf: dict
-    stage1: Stage1Conf
-    stage2: Stage2Conf
-    runtime: RuntimeConf
-    csa: CSAConf
-
-    @classmethod
-    def from_flat(cls, flat: dict[str, Any]) -> TrainConf:
-        """Validate a flat conf (`check_conf`) and split it into its parts."""
-        check_conf(flat)
-        flat = copy.deepcopy(flat)
-        parts = {name: part(**{field: flat[key] for key, (p, field) in FLAT.items() if p == name})
-                 for name, part in PARTS.items()}
-        return cls(affinities=tuple(flat["affinities"]), affinity_conf=flat["affinity_conf"],
-                   **parts)
-
-    def flat(self) -> dict[str, Any]:
-        """The stored form: the flat dict this conf resolves from, entry for entry, in order."""
-        flat = {"affinities": list(self.affinities),
-                "affinity_conf": copy.deepcopy(self.affinity_conf)}
-        flat.update({key: getattr(getattr(self, part), field)
-                     for key, (part, field) in FLAT.items()})
-        return flat
-
-
-PARTS = {"stage1": Stage1Conf, "stage2": Stage2Conf, "runtime": RuntimeConf, "csa": CSAConf}
-# flat entry -> (part, field of the part), after "affinities" and "affinity_conf" and in the
-# order of the stored form; stage 1 and CSA entries carry a suffix or prefix in the flat form
-FLAT: dict[str, tuple[str, str]] = {
-    "K1": ("stage1", "K1"), "proj_dim": ("stage1", "proj_dim"),
-    "input_dropout1": ("stage1", "input_dropout"), "weight_decay1": ("stage1", "weight_decay"),
-    "epochs1": ("stage1", "epochs"),
-    **{f.name: ("stage2", f.name) for f in fields(Stage2Conf)},
-    **{f.name: ("runtime", f.name) for f in fields(RuntimeConf)},
-    "csa_temperature": ("csa", "temperature"), "csa_alpha": ("csa", "alpha"),
-}
-ENTRIES = ("affinities", "affinity_conf", *FLAT)
 
 COUNTS = ("K1", "K", "L", "output_dim", "num_heads", "epochs", "epochs1", "batch_size", "ensemble",
           "val_batch_size", "num_bins", "lr", "lr_decay")
@@ -177,13 +79,14 @@ DROPOUTS = ("input_dropout1", "input_dropout", "attn_dropout", "radio_dropout",
             "query_radio_dropout")
 
 
-def check_conf(conf: dict[str, Any]) -> None:
-    """Refuse a flat training conf that cannot train (a UserError naming the flag of the
-    entry, or the entries that are not those of a training conf)."""
-    unknown, missing = sorted(set(conf) - set(ENTRIES)), [k for k in ENTRIES if k not in conf]
-    if unknown or missing:
-        raise UserError(f"The training conf has the unknown entries {unknown} and lacks "
-                        f"{missing}: its entries are those of train_conf.CONFS.")
+def check_conf(conf: dict[str, Any]) -> dict[str, Any]:
+    """`conf` merged over `default_conf` and validated, as a fresh dict: the conf training reads
+    and checkpoints store (a UserError names the flag of an entry that cannot train)."""
+    unknown = sorted(set(conf) - set(default_conf))
+    if unknown:
+        raise UserError(f"The training conf has the unknown entries {unknown}: its entries are "
+                        "those of train_conf.default_conf.")
+    conf = copy.deepcopy({**default_conf, **conf})
     for key in COUNTS:
         positive(f"--{key}", conf[key])
     positive("--proj_dim", conf["proj_dim"])
@@ -203,6 +106,8 @@ def check_conf(conf: dict[str, Any]) -> None:
         check_names(conf["affinities"])
     with about("--affinity_conf"):
         check_affinity_conf(conf["affinity_conf"])
+    conf["affinities"] = list(conf["affinities"])
+    return conf
 
 
 def _parse_value(text: str, like: Any) -> Any:
@@ -229,7 +134,7 @@ def add_conf_arguments(parser: argparse.ArgumentParser) -> None:
                         help="side affinities (none = visual only); default from --conf")
     parser.add_argument("--affinity_conf", type=_json_dict, default=None,
                         help='JSON overrides of affinity.DEFAULT_CONF, e.g. \'{"radius": 50}\'')
-    for key, value in CONFS["lamar"].items():
+    for key, value in default_conf.items():
         if key not in ("affinities", "affinity_conf"):
             kind = finite_float if isinstance(value, float) else (
                 lambda t, v=value: _parse_value(t, v))

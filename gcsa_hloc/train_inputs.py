@@ -1,9 +1,8 @@
-"""Checks of a training's inputs before the first model is built, and their identity.
+"""Checks of a training's inputs before the first model is built.
 
 Labels, hloc h5 files, the output folder, the device and a stage-1 checkpoint are refused with
 a user error naming the flag, file or image; the pipelines check their files with the same
-functions before their first step. `data_identity` digests what a training reads, so that a
-checkpoint knows its data.
+functions before their first step.
 """
 from __future__ import annotations
 
@@ -17,8 +16,6 @@ from .affinity import NEEDS
 from .errors import UnknownNameError, UserError, about, existing_file, output_dir
 from .io import h5_items, opened_h5
 from .labels import load_labels
-from .side_info import READ_AS
-from .steps import DigestCache
 
 
 def read_labels(path: Path | str, flag: str | None = None) -> dict[str, np.ndarray]:
@@ -83,18 +80,3 @@ def absent_side_information(affinities: Sequence[str], side, path: Path) -> list
         logger.warning("%s has no %s for any labelled image: training without the affinities %s.",
                        path, what, [a for a in dropped if NEEDS[a][0] == need])
     return dropped
-
-
-def data_identity(train: Path, val: Sequence[Path], global_descriptors: Sequence[Path],
-                  side_info: Path | None, cache: Path) -> dict:
-    """Content digests of the files a training reads (cached in `cache` by file stat), so a
-    checkpoint knows its data and other data means another training."""
-    for path in (train, *val, *global_descriptors, *([side_info] if side_info else [])):
-        existing_file("training input", path)
-    digests = DigestCache(cache)
-    identity = {"train": digests.digest(train), "val": [digests.digest(v) for v in val],
-                "global_descriptors": [digests.digest(g) for g in global_descriptors],
-                "side_info": None if side_info is None else digests.digest(side_info),
-                **({"side_info_read_as": READ_AS} if side_info else {})}
-    digests.save()
-    return identity

@@ -31,6 +31,8 @@ from .geometry import invert_pose, sampson_errors_of_matches
 from .io import (atomic_path, list_h5_names, read_keypoints, read_matches_flat, read_model,
                  read_pairs, unique_pairs)
 
+MAX_ERROR = 4.0  # a match is an inlier under this many keypoint uncertainties of Sampson error
+
 
 def reconstruction_from_images(records: Sequence[ImageRecord]) -> pycolmap.Reconstruction:
     """A pycolmap.Reconstruction of posed images (no points), e.g. for hloc triangulation.
@@ -139,7 +141,7 @@ def triangulate(
     pairs: Path,
     features: Path,
     matches: Path,
-    max_error: float = 4.0,
+    max_error: float = MAX_ERROR,
     min_match_score: float | None = None,
     options: dict | None = None,
     seed: int = 0,
@@ -201,7 +203,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
     parser.add_argument("--pairs", type=Path, required=True)
     parser.add_argument("--features", type=Path, required=True)
     parser.add_argument("--matches", type=Path, required=True)
-    parser.add_argument("--max_error", type=finite_float, default=4.0)
+    parser.add_argument("--max_error", type=finite_float, default=MAX_ERROR)
     return parser
 
 

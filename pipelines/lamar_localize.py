@@ -251,48 +251,45 @@ def local_conf(args: argparse.Namespace) -> dict | str:
 
 def extract_features(run: Run, conf: dict | str) -> Step:
     """Local features of the map and query images (appended: other queries add to it)."""
-    step = run.steps.step("features", run.args.local_features, conf,
-                          images=run.steps.images(run.image_dir))
-    with run.timer("local features"):
-        features.main(conf, run.image_dir, image_list=run.map_names + run.query_names,
-                      feature_path=step / "features.h5", device=run.args.device)
-    return step.finish()
+    return run.steps.run(
+        "features", run.args.local_features, features.main, {"conf": conf, "as_half": True},
+        conf_as=None, what="local features", append=True,
+        inputs={"images": run.steps.images(run.image_dir)}, outputs={"feature_path": "features.h5"},
+        given={"image_dir": run.image_dir, "image_list": run.map_names + run.query_names,
+               "overwrite": False, "device": run.args.device})
 
 
 def describe_globally(run: Run, feats: Step, conf: dict | str) -> Step:
-    """Global descriptors of map and queries, the vocabulary fitted on the map."""
-    step = run.steps.step("global", run.args.global_features, conf, features=feats,
-                          fit=stable_hash(run.map_names))  # the images it reads, not their poses
-    with run.timer("global descriptors"):
-        global_features.main(conf, feats / "features.h5", image_list=run.map_names + run.query_names,
-                             global_path=step / "global-feats.h5", fit_list=run.map_names,
-                             image_dir=run.image_dir, device=run.args.device)
-    return step.finish()
+    """Global descriptors of map and queries, the vocabulary fitted on the map (appended)."""
+    return run.steps.run(
+        "global", run.args.global_features, global_features.main,
+        {"conf": conf, "as_half": False}, conf_as=None, what="global descriptors", append=True,
+        inputs={"features": feats, "fit": stable_hash(run.map_names)},  # the images it reads
+        outputs={"global_path": "global-feats.h5"},
+        given={"features": feats / "features.h5", "image_list": run.map_names + run.query_names,
+               "fit_list": run.map_names, "image_dir": run.image_dir, "overwrite": False,
+               "device": run.args.device})
 
 
 def side_information(run: Run) -> Step:
     """Database poses and radio descriptors (past-only window for queries)."""
     sessions = [run.args.map_session, *run.queries]
     shuffle = run.args.seed if run.args.shuffle_query_radio else None
-    conf = {"sessions": sessions, **({"shuffle_query_radio": shuffle} if shuffle is not None else {}),
-            "read_as": side_info.READ_AS}
-    step = run.steps.step("side_info", "lamar" if shuffle is None else "lamar-shuffled", conf,
-                          **run.sessions(sessions))
-    if not step.done:
-        with run.timer("side information"):
-            side_info.main(run.scene, step / "side_info.h5", sessions=sessions,
-                           shuffle_query_radio=shuffle)
-    return step.finish()
+    conf = {"sessions": sessions, "shuffle_query_radio": shuffle, "window_s": side_info.WINDOW_S,
+            "query_poses": "none"}
+    return run.steps.run(
+        "side_info", "lamar" if shuffle is None else "lamar-shuffled", side_info.main, conf,
+        conf_as=None, what="side information", inputs=run.sessions(sessions),
+        outputs={"output": "side_info.h5"}, given={"scene_dir": run.scene})
 
 
 def match(run: Run, feats: Step, conf_name: str, pairs: Path, what: str) -> Step:
     """Match a pairs file into the matches file of (matcher conf, features): appended."""
-    conf = matching.confs.get(conf_name, conf_name)
-    step = run.steps.step("matches", conf_name, conf, features=feats)
-    with run.timer(what):
-        matching.main(conf, pairs, feats / "features.h5", matches=step / "matches.h5",
-                      device=run.args.device)
-    return step.finish()
+    return run.steps.run(
+        "matches", conf_name, matching.main, matching.confs.get(conf_name, conf_name), what=what,
+        append=True, inputs={"features": feats}, outputs={"matches": "matches.h5"},
+        given={"pairs": pairs, "features": feats / "features.h5", "overwrite": False,
+               "device": run.args.device})
 
 
 def build_map(run: Run, feats: Step, glob: Step, side: Step) -> tuple[Step, Step]:
@@ -302,26 +299,42 @@ def build_map(run: Run, feats: Step, glob: Step, side: Step) -> tuple[Step, Step
     session, so other query sessions do not rebuild the map."""
     n = run.args.num_pairs_map
     map_id = run.session(run.args.map_session)
-    pairs = run.steps.step("pairs", f"map-top{n}", {"num_matched": n, "num_candidates": 100,
-                                                   "frustum_filter": True}, descriptors=glob, map=map_id)
-    if not pairs.done:
-        with run.timer("map pairs"):
-            pairs_from_gcsa.main(glob / "global-feats.h5", pairs / "pairs.txt", n,
-                                 query_list=run.map_names, db_list=run.map_names, reranker="none",
-                                 num_candidates=100, side_info=side / "side_info.h5",
-                                 conf={"frustum_filter": True}, device=run.args.device)
-        pairs.finish()
+    pairs = run.steps.run(
+        "pairs", f"map-top{n}", pairs_from_gcsa.main,
+        {"num_matched": n, "reranker": "none", "num_candidates": 100,
+         "conf": {"frustum_filter": True}},
+        conf_as=None, what="map pairs", inputs={"descriptors": glob, "map": map_id},
+        outputs={"output": "pairs.txt"},
+        given={"descriptors": glob / "global-feats.h5", "query_list": run.map_names,
+               "db_list": run.map_names, "side_info": side / "side_info.h5",
+               "device": run.args.device})
     matches = match(run, feats, run.args.matcher, pairs / "pairs.txt", "map matching")
-    sfm = run.steps.step("sfm", "triangulation", {"max_error": 4.0, "seed": run.args.seed},
-                         pairs=pairs, matches=matches, map=map_id)
-    if not sfm.done:
-        with run.timer("triangulation"):
-            triangulation.triangulate(sfm / "model",
-                                      triangulation.reconstruction_from_images(run.map_images),
-                                      run.image_dir, pairs / "pairs.txt", feats / "features.h5",
-                                      matches / "matches.h5", seed=run.args.seed)
-        sfm.finish()
+    sfm = run.steps.run(
+        "sfm", "triangulation", triangulation.triangulate,
+        {"max_error": triangulation.MAX_ERROR, "seed": run.args.seed}, conf_as=None,
+        what="triangulation", inputs={"pairs": pairs, "matches": matches, "map": map_id},
+        outputs={"sfm_dir": "model"},
+        given={"reference": triangulation.reconstruction_from_images(run.map_images),
+               "image_dir": run.image_dir, "pairs": pairs / "pairs.txt",
+               "features": feats / "features.h5", "matches": matches / "matches.h5"})
     return matches, sfm
+
+
+def write_labels(scene: Path, global_descriptors: Path, features: Path, output: Path, *,
+                 mode: str, matcher: str, matches: Path, num_candidates: int,
+                 max_queries: int | None, select_fraction: float | None, seed: int,
+                 tau2: float, min_score: float, map_session: str, query_sessions: Sequence[str],
+                 device: str | None) -> None:
+    """The labels step: ground_truth.main into `output`; in `train` mode the fit / select
+    split of the map's training queries beside it."""
+    ground_truth.main(scene, global_descriptors, features, output, mode=mode,
+                      num_candidates=num_candidates, max_queries=max_queries, matcher=matcher,
+                      matches=matches, seed=seed, map_session=map_session,
+                      query_sessions=query_sessions, tau2=tau2, min_score=min_score,
+                      device=device)
+    if select_fraction is not None:
+        ground_truth.split_labels(output, output.with_name("labels-fit.npz"),
+                                  output.with_name("labels-select.npz"), select_fraction, seed)
 
 
 def label(run: Run, feats: Step, glob: Step, mode: str) -> Step:
@@ -332,26 +345,22 @@ def label(run: Run, feats: Step, glob: Step, mode: str) -> Step:
     conf = {"mode": mode, "matcher": args.label_matcher, "seed": args.seed,
             "num_candidates": args.num_candidates if val else args.num_label_candidates,
             "max_queries": None if val else args.max_train_queries,
-            "select_fraction": None if val else SELECT_FRACTION}
+            "select_fraction": None if val else SELECT_FRACTION,
+            "tau2": ground_truth.TAU2, "min_score": ground_truth.MIN_SCORE}
     label_matches = run.steps.step("matches", args.label_matcher,
                                    matching.confs.get(args.label_matcher, args.label_matcher),
                                    features=feats)
     sessions = [args.map_session, *(run.evaluated if val else [])]
-    step = run.steps.step("labels", f"{mode}-{args.label_matcher}", conf, features=feats,
-                          descriptors=glob, matches=label_matches, **run.sessions(sessions))
-    if not step.done:
-        with run.timer(f"labels ({mode})"):
-            ground_truth.main(run.scene, glob / "global-feats.h5", feats / "features.h5",
-                              step / "labels.npz", mode=mode, num_candidates=conf["num_candidates"],
-                              max_queries=conf["max_queries"], matcher=args.label_matcher,
-                              matches=label_matches / "matches.h5", seed=args.seed,
-                              map_session=args.map_session, query_sessions=run.evaluated,
-                              device=args.device)
-            if not val:
-                ground_truth.split_labels(step / "labels.npz", step / "labels-fit.npz",
-                                          step / "labels-select.npz", SELECT_FRACTION, args.seed)
-        label_matches.finish()
-    return step.finish()
+    return run.steps.run(
+        "labels", f"{mode}-{args.label_matcher}", write_labels, conf, conf_as=None,
+        what=f"labels ({mode})", also_writes=[label_matches],
+        inputs={"features": feats, "descriptors": glob, "matches": label_matches,
+                **run.sessions(sessions)},
+        outputs={"output": "labels.npz"},
+        given={"scene": run.scene, "global_descriptors": glob / "global-feats.h5",
+               "features": feats / "features.h5", "matches": label_matches / "matches.h5",
+               "map_session": args.map_session, "query_sessions": run.evaluated,
+               "device": args.device})
 
 
 def train_reranker(run: Run, method: str, labels: Step, glob: Step, side: Step,
@@ -359,71 +368,88 @@ def train_reranker(run: Run, method: str, labels: Step, glob: Step, side: Step,
     """A CSA or GCSA checkpoint trained on the map labels (resumes an interrupted training)."""
     conf = train.fit_to_labels({**train_conf.CONFS[run.args.train_conf], "seed": run.args.train_seed},
                                labels / "labels-fit.npz")
-    step = run.steps.step("train", f"{method}-{run.args.train_conf}", {"method": method, **conf},
-                          labels=labels, descriptors=glob, side=side)
-    if not step.done:
-        with run.timer(f"training ({method})"):
-            train.main(conf, labels / "labels-fit.npz", [labels / "labels-select.npz"],
-                       [glob / "global-feats.h5"], step.dir, side_info=side / "side_info.h5",
-                       method=method, descriptor_conf=descriptor_conf, device=run.args.device)
-    return step.finish()
+    return run.steps.run(
+        "train", f"{method}-{run.args.train_conf}", train.main, {"conf": conf, "method": method},
+        conf_as=None, step_as="step", what=f"training ({method})",
+        inputs={"labels": labels, "descriptors": glob, "side": side}, outputs={"output": "."},
+        given={"train": labels / "labels-fit.npz", "val": [labels / "labels-select.npz"],
+               "global_descriptors": [glob / "global-feats.h5"],
+               "side_info": side / "side_info.h5", "descriptor_conf": descriptor_conf,
+               "overwrite": False, "resume": False, "device": run.args.device})
+
+
+def rank_pairs(descriptors: Path, output: Path, *, reranker: str, num: int, num_loc: list[int],
+               query_list: list[str], db_list: list[str], checkpoint: Path | None,
+               side_info: Path, device: str | None) -> None:
+    """The query pairs step: the top `num` re-ranked into `output`, and its top-k files."""
+    pairs_from_gcsa.main(descriptors, output, num, query_list=query_list, db_list=db_list,
+                         reranker=reranker, num_candidates=num, checkpoint=checkpoint,
+                         side_info=side_info, device=device)
+    write_top_pairs(output, num_loc)
 
 
 def rank(run: Run, name: str, glob: Step, side: Step, checkpoint: str | None,
          checkpoint_path: Path | None) -> Step:
     """Query pairs: the top `--num_candidates` re-ranked by `name`, and their top-k files."""
     args = run.args
-    step = run.steps.step("pairs", f"query-{name}", {"reranker": name, "num": args.num_candidates,
-                                                   "num_loc": sorted(set(args.num_loc))},
-                          descriptors=glob, side=side, checkpoint=checkpoint,
-                          queries=run.sessions(list(run.queries)),
-                          map=run.session(args.map_session))
-    if not step.done:
-        with run.timer(f"re-ranking ({name})"):
-            pairs_from_gcsa.main(glob / "global-feats.h5", step / "pairs.txt", args.num_candidates,
-                                 query_list=run.query_names, db_list=run.map_names, reranker=name,
-                                 num_candidates=args.num_candidates, checkpoint=checkpoint_path,
-                                 side_info=side / "side_info.h5", device=args.device)
-            write_top_pairs(step / "pairs.txt", args.num_loc)
-        step.finish()
-    return step
+    return run.steps.run(
+        "pairs", f"query-{name}", rank_pairs,
+        {"reranker": name, "num": args.num_candidates, "num_loc": sorted(set(args.num_loc))},
+        conf_as=None, what=f"re-ranking ({name})",
+        inputs={"descriptors": glob, "side": side, "checkpoint": checkpoint,
+                "queries": run.sessions(list(run.queries)), "map": run.session(args.map_session)},
+        outputs={"output": "pairs.txt"},
+        given={"descriptors": glob / "global-feats.h5", "query_list": run.query_names,
+               "db_list": run.map_names, "checkpoint": checkpoint_path,
+               "side_info": side / "side_info.h5", "device": args.device})
+
+
+def oracle_pairs(labels: Path, poses: dict[str, np.ndarray], output: Path, *,
+                 num_loc: list[int]) -> None:
+    """The oracle pairs step: each query's best-scoring overlapping candidates by the labels."""
+    ground_truth.oracle_pairs(output, load_labels(labels), poses, max(num_loc))
+    write_top_pairs(output, num_loc)
 
 
 def oracle(run: Run, labels: Step) -> Step:
     """Pairs from the true poses (the best-scoring overlapping candidates of each query)."""
-    num_loc = sorted(set(run.args.num_loc))
-    step = run.steps.step("pairs", "query-oracle", {"reranker": "oracle", "num_loc": num_loc},
-                          labels=labels)
-    if not step.done:
-        poses = {r.name: r.cam_to_world for r in run.map_images}
-        poses.update({r.name: r.cam_to_world for sid in run.evaluated for r in run.queries[sid]})
-        ground_truth.oracle_pairs(step / "pairs.txt", load_labels(labels / "labels.npz"), poses,
-                                  max(num_loc))
-        write_top_pairs(step / "pairs.txt", num_loc)
-    return step.finish()
+    poses = {r.name: r.cam_to_world for r in run.map_images}
+    poses.update({r.name: r.cam_to_world for sid in run.evaluated for r in run.queries[sid]})
+    return run.steps.run(
+        "pairs", "query-oracle", oracle_pairs, {"num_loc": sorted(set(run.args.num_loc))},
+        conf_as=None, what="re-ranking (oracle)", inputs={"labels": labels},
+        outputs={"output": "pairs.txt"},
+        given={"labels": labels / "labels.npz", "poses": poses})
+
+
+def localize_pairs(reconstruction: pycolmap.Reconstruction, queries: list[localize.Query],
+                   pairs: Path, features: Path, matches: Path, results: Path, poses: Path, *,
+                   k: int, rig: bool, seed: int, covisibility_clustering: str) -> None:
+    """The localization step: poses of the queries from a top-k pairs file, as hloc results
+    and LaMAR poses files (`poses_<session>.txt`, keyed names)."""
+    res = localize.localize(reconstruction, queries, pairs_to_retrieval(read_pairs(pairs)),
+                            features, matches, rig=rig, seed=seed,
+                            covisibility_clustering=covisibility_clustering != "off",
+                            cluster_by_rank=covisibility_clustering == "rank")
+    write_results(results, res)
+    localize.write_session_poses(poses, res, queries)
 
 
 def localize_queries(run: Run, ranking: Step, k: int, feats: Step, matches: Step, sfm: Step,
                      reconstruction: pycolmap.Reconstruction, loc_queries: list[localize.Query]
                      ) -> Step:
     """Poses of the queries from their top-k pairs: hloc results and LaMAR poses files."""
-    rig = not run.args.per_camera
-    clustering = run.args.covisibility_clustering
-    step = run.steps.step("localization", f"{ranking.label}-top{k}",
-                          {"k": k, "rig": rig, "seed": run.args.seed,
-                           "covisibility_clustering": clustering, "poses": "poses_<session>"},
-                          pairs=ranking, matches=matches, sfm=sfm, features=feats,
-                          queries=run.sessions(list(run.queries)))
-    if not step.done:
-        with run.timer("localization"):
-            pairs = pairs_to_retrieval(read_pairs(ranking / f"pairs-top{k}.txt"))
-            res = localize.localize(reconstruction, loc_queries, pairs, feats / "features.h5",
-                                    matches / "matches.h5", rig=rig, seed=run.args.seed,
-                                    covisibility_clustering=clustering != "off",
-                                    cluster_by_rank=clustering == "rank")
-            write_results(step / "results.txt", res)
-            localize.write_session_poses(step / "poses", res, loc_queries)  # keyed names
-    return step.finish()
+    return run.steps.run(
+        "localization", f"{ranking.label}-top{k}", localize_pairs,
+        {"k": k, "rig": not run.args.per_camera, "seed": run.args.seed,
+         "covisibility_clustering": run.args.covisibility_clustering},
+        conf_as=None, what="localization",
+        inputs={"pairs": ranking, "matches": matches, "sfm": sfm, "features": feats,
+                "queries": run.sessions(list(run.queries))},
+        outputs={"results": "results.txt", "poses": "poses"},
+        given={"reconstruction": reconstruction, "queries": loc_queries,
+               "pairs": ranking / f"pairs-top{k}.txt", "features": feats / "features.h5",
+               "matches": matches / "matches.h5"})
 
 
 def pose_errors_of(run: Run, step: Step, sid: str
@@ -528,7 +554,8 @@ def start(args: argparse.Namespace) -> Run:
     evaluated = [sid for sid in query_sessions if capture.session(sid).ground_truth_available()]
     for sid in sorted(set(query_sessions) - set(evaluated)):
         logger.warning("Session %s has no ground truth: its poses are written, not evaluated.", sid)
-    return Run(args, Steps(args.outputs), timer, scene, capture, map_images, queries, evaluated)
+    return Run(args, Steps(args.outputs, timer), timer, scene, capture, map_images, queries,
+               evaluated)
 
 
 def check_args(args: argparse.Namespace) -> None:

@@ -45,7 +45,7 @@ from gcsa_hloc.labels import load_table
 from gcsa_hloc.matching import check_conf as check_matcher
 from gcsa_hloc.model import read_checkpoint, update_checkpoint
 from gcsa_hloc.rerank import get_reranker
-from gcsa_hloc.steps import Steps
+from gcsa_hloc.steps import Step, Steps
 from gcsa_hloc.train_conf import CONFS as TRAIN_CONFS
 from gcsa_hloc.train_inputs import check_h5_images
 
@@ -138,11 +138,12 @@ def main(
     model_id = steps.digests.tree(reference_sfm, sorted(p for p in Path(reference_sfm).iterdir()
                                                         if p.is_file()))
     if side_info_path is None:
-        side = steps.step("side_info", "model", {}, model=model_id)
-        side_path = side / "side_info.h5"
-        if not side.done:
-            side_info.main(None, side_path, db_model=Path(reference_sfm))
-        side.finish()
+        side_path = steps.run(
+            "side_info", "model", side_info.main,
+            {"window_s": side_info.WINDOW_S, "query_poses": "none"}, conf_as=None,
+            what="side information", inputs={"model": model_id},
+            outputs={"output": "side_info.h5"},
+            given={"scene_dir": None, "db_model": Path(reference_sfm)}) / "side_info.h5"
     else:
         side_path = Path(side_info_path)
     if affinities is None:
@@ -157,35 +158,24 @@ def main(
                       exclude_frames=exclude_frames, max_queries=max_queries,
                       test_fraction=TEST_FRACTION, test_gap=TEST_GAP,
                       test_split="place-other-sequences", select_fraction=SELECT_FRACTION)
-    labels = steps.step("labels", "model", label_conf, model=model_id,
-                        features=steps.file(features), descriptors=steps.file(global_descriptors),
-                        matches=steps.file(matches))
-    if not labels.done:
-        queries = ground_truth.model_queries(names, max_queries, seed)
-        held, dropped = ground_truth.place_block(np.stack([poses[q][:3, 3] for q in queries]),
-                                                 TEST_FRACTION, TEST_GAP, seed)
-        held_out = [q for q, h in zip(queries, held) if h]
-        ground_truth.main_from_model(reference_sfm, global_descriptors, features,
-                                     labels / "labels.npz", num_candidates, max_queries, matcher,
-                                     matches, seed, exclude_frames, isolated=held_out)
-        ground_truth.split_labels(labels / "labels.npz", labels / "labels-rest.npz",
-                                  labels / "labels-test.npz", TEST_FRACTION, seed, held=held_out,
-                                  dropped=[q for q, d in zip(queries, dropped) if d])
-        ground_truth.split_labels(labels / "labels-rest.npz", labels / "labels-fit.npz",
-                                  labels / "labels-select.npz",
-                                  SELECT_FRACTION, seed)
-    labels.finish()
-    fit, test = labels / "labels-fit.npz", labels / "labels-test.npz"
+    labels = steps.run(
+        "labels", "model", model_labels, label_conf, what="labels",
+        inputs={"model": model_id, "features": steps.file(features),
+                "descriptors": steps.file(global_descriptors), "matches": steps.file(matches)},
+        outputs={"output": "labels.npz"},
+        given={"reference_sfm": reference_sfm, "global_descriptors": global_descriptors,
+               "features": features, "matches": matches, "names": names, "poses": poses})
+    fit = labels / "labels-fit.npz"
     conf = train.fit_to_labels(conf, fit)
-    trained = steps.step("train", f"gcsa-{conf_name}", conf, labels=labels,
-                         descriptors=steps.file(global_descriptors), side=steps.file(side_path))
-    checkpoint = train.main(conf, fit, [labels / "labels-select.npz"], [global_descriptors],
-                            trained.dir, side_info=side_path, method="gcsa",
-                            descriptor_conf={"name": Path(global_descriptors).stem})
-    heldout = heldout_gain(test, global_descriptors, side_path, checkpoint)
-    if read_checkpoint(checkpoint).get("heldout") != heldout:
-        update_checkpoint(checkpoint, heldout=heldout)
-    trained.finish()
+    trained = steps.run(
+        "train", f"gcsa-{conf_name}", train_and_test, conf, step_as="step", what="training",
+        inputs={"labels": labels, "descriptors": steps.file(global_descriptors),
+                "side": steps.file(side_path)},
+        outputs={"output": "."},
+        given={"labels": labels.dir, "global_descriptors": global_descriptors,
+               "side_info": side_path})
+    checkpoint = trained / "gcsa.pt"
+    heldout = read_checkpoint(checkpoint)["heldout"]
     result = dict(checkpoint=str(checkpoint), side_info=str(side_path), conf=conf_name,
                   affinities=conf["affinities"], test_queries=heldout["queries"],
                   map10_none=heldout["map10_none"], map10_gcsa=heldout["map10_gcsa"],
@@ -199,6 +189,38 @@ def main(
     with atomic_path(output / "result.json") as tmp:
         tmp.write_text(json.dumps(result, indent=2) + "\n")
     return result
+
+
+def model_labels(conf: dict, reference_sfm: Path, global_descriptors: Path, features: Path,
+                 matches: Path | None, names: Sequence[str], poses: dict, output: Path) -> None:
+    """The labels step: the model's images labelled against each other, a contiguous place
+    held out for the test (`conf["test_fraction"]`, gap `test_gap`), the rest split into fit
+    and select."""
+    queries = ground_truth.model_queries(names, conf["max_queries"], conf["seed"])
+    held, dropped = ground_truth.place_block(np.stack([poses[q][:3, 3] for q in queries]),
+                                             conf["test_fraction"], conf["test_gap"], conf["seed"])
+    held_out = [q for q, h in zip(queries, held) if h]
+    ground_truth.main_from_model(reference_sfm, global_descriptors, features, output,
+                                 conf["num_candidates"], conf["max_queries"], conf["matcher"],
+                                 matches, conf["seed"], conf["exclude_frames"], isolated=held_out)
+    rest, test = output.with_name("labels-rest.npz"), output.with_name("labels-test.npz")
+    ground_truth.split_labels(output, rest, test, conf["test_fraction"], conf["seed"],
+                              held=held_out, dropped=[q for q, d in zip(queries, dropped) if d])
+    ground_truth.split_labels(rest, output.with_name("labels-fit.npz"),
+                              output.with_name("labels-select.npz"), conf["select_fraction"],
+                              conf["seed"])
+
+
+def train_and_test(conf: dict, step: Step, labels: Path, global_descriptors: Path, side_info: Path,
+                   output: Path) -> None:
+    """The training step: GCSA on the fit labels, selected on the select labels, and its
+    held-out gain stored in the checkpoint (`heldout`)."""
+    checkpoint = train.main(conf, labels / "labels-fit.npz", [labels / "labels-select.npz"],
+                            [global_descriptors], output, side_info=side_info, method="gcsa",
+                            descriptor_conf={"name": Path(global_descriptors).stem},
+                            step=step)
+    update_checkpoint(checkpoint, heldout=heldout_gain(labels / "labels-test.npz",
+                                                       global_descriptors, side_info, checkpoint))
 
 
 def heldout_gain(test: Path, global_descriptors: Path, side_path: Path, checkpoint: Path

@@ -1,4 +1,5 @@
 """Two-stage training on a toy problem: it learns, resumes exactly, fails clearly, runs DDP."""
+import json
 import shutil
 import socket
 from pathlib import Path
@@ -186,10 +187,13 @@ def test_other_data_in_the_same_output_trains_anew(toy, side_from_clusters):
                    "--conf", "cpu", "--affinities", "--K1", "15", "--K", "15", "--L", "15",
                    "--device", "cpu", "--resume"])
     second = read_checkpoint(_run(other, toy / "out", conf))
-    assert second["data_identity"] != first["data_identity"]
+    assert second["step_key"] != first["step_key"]
+    # the step layer's record of the folder is the training's only cache
+    recorded = json.loads((toy / "out" / "configuration.json").read_text())
+    assert recorded["step"] == "train" and recorded["key"] == second["step_key"]
     assert any(not torch.equal(second["model"][k], first["model"][k]) for k in first["model"])
     stage1 = read_checkpoint(toy / "out" / "stage1" / "last.pt")
-    assert stage1["data_identity"] == second["data_identity"] and stage1["epoch"] == 1
+    assert stage1["step_key"] == second["step_key"] and stage1["epoch"] == 1
     assert second["val_metrics"] == read_checkpoint(_run(other, toy / "fresh", conf))["val_metrics"]
 
 
@@ -247,8 +251,8 @@ def test_cli_flags_override_conf():
     assert conf["affinities"] == [] and conf["L"] == 127
 
 
-# the flat form of the `tiny` conf as checkpoints and pipeline steps stored it before the confs
-# were typed (entries and order): it must keep resolving and round-tripping unchanged
+# the `tiny` conf as checkpoints and pipeline steps store it (entries and order): it must keep
+# matching what `check_conf` gives, so existing checkpoints and step keys stay valid
 STORED_TINY = {
     "affinities": ["positional-db", "radio"], "affinity_conf": {}, "K1": 15, "proj_dim": 64,
     "input_dropout1": 0.2, "weight_decay1": 0.0, "epochs1": 2, "K": 15, "L": 15,
@@ -261,39 +265,37 @@ STORED_TINY = {
 }
 
 
-def test_stored_flat_conf_resolves_and_round_trips():
-    conf = train_conf.TrainConf.from_flat(STORED_TINY)
-    assert conf == train_conf.TrainConf.from_flat(train_conf.CONFS["tiny"])
-    assert conf.affinities == ("positional-db", "radio") and conf.affinity_conf == {}
-    assert conf.stage1 == train_conf.Stage1Conf(K1=15, proj_dim=64, input_dropout=0.2,
-                                                weight_decay=0.0, epochs=2)
-    assert (conf.stage2.K, conf.stage2.L, conf.stage2.input_dropout, conf.stage2.epochs) == (
-        15, 15, 0.1, 3)
-    assert conf.runtime.lr == 1e-3 and conf.runtime.amp is False and conf.runtime.seed == 0
-    assert conf.csa == train_conf.CSAConf(temperature=2.0, alpha=0.5)
-    assert list(conf.flat().items()) == list(STORED_TINY.items())  # entries and order
-    for name, flat in train_conf.CONFS.items():
-        assert list(train_conf.TrainConf.from_flat(flat).flat().items()) == list(flat.items()), name
+def test_check_conf_merges_over_the_defaults_in_the_stored_order():
+    conf = train_conf.check_conf(train_conf.CONFS["tiny"])
+    assert list(conf.items()) == list(STORED_TINY.items())  # entries, values and order
+    assert conf is not train_conf.CONFS["tiny"]
+    assert conf["affinity_conf"] is not train_conf.CONFS["tiny"]["affinity_conf"]
+    for name, named in train_conf.CONFS.items():
+        assert list(train_conf.check_conf(named).items()) == list(named.items()), name
+    # hloc's rule: a partial conf is the defaults updated with it, in the defaults' order
+    partial = train_conf.check_conf({"epochs": 2, "lr": 3e-4, "affinities": ("radio",)})
+    assert list(partial) == list(train_conf.default_conf)
+    assert partial == {**train_conf.default_conf, "epochs": 2, "lr": 3e-4, "affinities": ["radio"]}
 
 
-def test_flat_conf_errors_name_the_flag():
+def test_conf_errors_name_the_flag():
     with pytest.raises(ValueError, match=r"^--L \(99\) must be <= --K \(15\)\.$"):
-        train_conf.TrainConf.from_flat({**STORED_TINY, "L": 99})
+        train_conf.check_conf({**STORED_TINY, "L": 99})
     with pytest.raises(ValueError, match=r"^--attn_dropout must be in \[0, 1\), not 1\.0\.$"):
-        train_conf.TrainConf.from_flat({**STORED_TINY, "attn_dropout": 1.0})
-    with pytest.raises(ValueError, match=r"unknown entries \['K2'\] and lacks \['csa_alpha'\]"):
-        train_conf.TrainConf.from_flat({**{k: v for k, v in STORED_TINY.items()
-                                           if k != "csa_alpha"}, "K2": 3})
+        train_conf.check_conf({**STORED_TINY, "attn_dropout": 1.0})
+    with pytest.raises(ValueError, match=r"^--L \(127\) must be <= --K \(15\)\.$"):
+        train_conf.check_conf({"K": 15})  # checked after the merge: L is the default's
+    with pytest.raises(ValueError, match=r"unknown entries \['K2'\]"):
+        train_conf.check_conf({**STORED_TINY, "K2": 3})
 
 
 def test_checkpoints_store_the_flat_conf(toy):
-    """A checkpoint stores the flat conf it was given (as before the confs were typed), so an
+    """A checkpoint stores the flat conf it was given, entry for entry and in order, so an
     existing checkpoint of that conf and data is found done."""
     conf = {**CONF, "affinities": [], "epochs1": 1, "epochs": 1}
     final = _run(toy, toy / "out", conf)
     ckpt = read_checkpoint(final)
     assert list(ckpt["train_conf"].items()) == list(conf.items())
-    assert train_conf.TrainConf.from_flat(ckpt["train_conf"]) == train_conf.TrainConf.from_flat(conf)
     stage2 = read_checkpoint(toy / "out" / "stage2" / "last.pt")
     assert stage2["signature"]["conf"] == conf and stage2["signature"]["stage"] == "stage2"
     mtime = final.stat().st_mtime_ns
