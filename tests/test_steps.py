@@ -149,7 +149,7 @@ def test_a_killed_appender_leaves_a_readable_file(tmp_path):
 
 
 def test_step_finish_is_idempotent(tmp_path):
-    step = Step(tmp_path, "x", "y", {"a": 1}, {}).begin()
+    step = Step(tmp_path, "pairs", "y", {"a": 1}, {}).begin()
     step.finish()
     mtime = (step / "configuration.json").stat().st_mtime_ns
     step.finish()
