@@ -452,7 +452,7 @@ def main(
                         global_descriptors=[steps.file(g) for g in global_descriptors],
                         side_info=steps.file(side_info),
                         stage1_checkpoint=steps.file(stage1_checkpoint))
-        if step.done and final.exists() and not overwrite:
+        if step.done and not overwrite:  # its outputs (final among them) intact
             logger.info(f"{final} exists with the same conf and data; nothing to do.")
             return final
     if resume and final.exists() and read_checkpoint(final).get("step_key") != step.key:
