@@ -16,13 +16,17 @@ hloc h5 file (features, matching, the matching of the labels) runs `h5_share`:
 
 A kill at any point leaves the output holding only complete items and the parts holding the
 rest of what was computed; the next run merges those first and computes only what is missing.
-The process group uses gloo on CPUs and nccl on GPUs; each rank uses cuda:LOCAL_RANK.
+The process group uses gloo on CPUs and nccl on GPUs; each rank uses cuda:LOCAL_RANK. A step
+that is not sharded runs on rank 0 inside `alone()`, where this process counts as one of one,
+while the other ranks wait for it (`steps.Steps.run`); the group's timeout (`WAIT`) is long
+enough for such a step (a training) to take hours.
 """
 from __future__ import annotations
 
 import contextlib
 import os
 from dataclasses import dataclass
+from datetime import timedelta
 from pathlib import Path
 from typing import Callable, Iterator, Sequence, TypeVar
 
@@ -34,6 +38,8 @@ from .backends import resolve_device
 from .io import LOCK_SUFFIX, H5Appender, h5_items, locked, opened_h5
 
 T = TypeVar("T")
+WAIT = timedelta(hours=24)  # how long a rank waits in a collective for the others
+_alone = [False]  # inside `alone()`: no process group is used
 
 
 @dataclass
@@ -51,13 +57,24 @@ def init_distributed(device: str | torch.device | None = None) -> Dist:
     torchrun). Joining twice (several steps in one process) reuses the group."""
     dev = resolve_device(device)
     world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
+    if world <= 1 or _alone[0]:
         return Dist(0, 1, dev)
     if dev.type == "cuda":
         torch.cuda.set_device(dev)
     if not dist.is_initialized():
-        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo")
+        dist.init_process_group("nccl" if dev.type == "cuda" else "gloo", timeout=WAIT)
     return Dist(dist.get_rank(), dist.get_world_size(), dev)
+
+
+@contextlib.contextmanager
+def alone() -> Iterator[None]:
+    """Run the block as a single process would, also under torchrun: `init_distributed` gives
+    rank 0 of 1 (a step that rank 0 runs by itself: one output, no collective)."""
+    before, _alone[0] = _alone[0], True
+    try:
+        yield
+    finally:
+        _alone[0] = before
 
 
 def barrier(d: Dist) -> None:

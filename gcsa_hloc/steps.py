@@ -18,7 +18,10 @@ from contextlib import nullcontext
 from pathlib import Path
 from typing import Any, Callable, ContextManager, Iterable, Mapping, Sequence
 
+import torch
+
 from . import logger
+from .distributed import Dist, alone, barrier, broadcast
 from .io import atomic_path, clean_temporaries
 
 CONFIGURATION = "configuration.json"
@@ -185,13 +188,20 @@ class Step:
 
 
 class Steps:
-    """The steps of one outputs root, with the digest cache of the files they read."""
+    """The steps of one outputs root, with the digest cache of the files they read.
+
+    Under torchrun (`dist`: this process's place in the group) every rank walks through the
+    same steps: a sharded step runs on every rank, each computing its share; any other runs
+    on rank 0 alone while the others wait; rank 0 alone decides whether a step is done and
+    finishes it."""
 
     def __init__(self, root: Path | str,
-                 timer: Callable[[str], ContextManager] = lambda what: nullcontext()):
+                 timer: Callable[[str], ContextManager] = lambda what: nullcontext(),
+                 dist: Dist | None = None):
         self.root = Path(root)
         self.digests = DigestCache(self.root / ".digests.json")
         self.timer = timer  # `with timer(what):` around the work of each step that runs
+        self.dist = dist if dist is not None else Dist(0, 1, torch.device("cpu"))
 
     def step(self, name: str, label: str, conf: Any, **inputs: Any) -> Step:
         """The step `name` for this conf and these input identities (its folder is created)."""
@@ -211,7 +221,7 @@ class Steps:
     def run(self, name: str, label: str, fn: Callable[..., Any], conf: Any, *, what: str,
             inputs: Mapping[str, Any], outputs: Mapping[str, str],
             given: Mapping[str, Any] | None = None, conf_as: str | None = "conf",
-            step_as: str | None = None, append: bool = False,
+            step_as: str | None = None, append: bool = False, sharded: bool = False,
             also_writes: Sequence[Step] = ()) -> Step:
         """The step `name` keyed by its version, `conf` and `inputs` (identities or Steps), run
         unless it is done and finished: `fn(**given, **{arg: step / file of outputs},
@@ -220,16 +230,23 @@ class Steps:
         image names of a keyed session) and the device. `append`: the function always runs, as
         it adds only what is missing to its files; `also_writes`: steps whose files it adds to,
         finished with it; `step_as`: the argument that receives the Step itself (a training
-        keys its checkpoints by it)."""
+        keys its checkpoints by it); `sharded`: under torchrun every rank runs the function,
+        which shares the work among them (e.g. `distributed.h5_share`), where otherwise rank 0
+        runs it alone while the others wait."""
         step = self.step(name, label, conf, **inputs)
-        if append or not step.done:
+        first = self.dist.rank == 0
+        if broadcast(self.dist, (append or not step.done) if first else None):
             kwargs = {**(given or {}), **{arg: step / f for arg, f in outputs.items()},
                       **({step_as: step} if step_as else {})}
-            with self.timer(what):
-                fn(**kwargs, **(conf if conf_as is None else {conf_as: conf}))
-        for other in also_writes:
-            other.finish()
-        return step.finish()
+            with self.timer(what), (nullcontext() if sharded else alone()):
+                if sharded or first:
+                    fn(**kwargs, **(conf if conf_as is None else {conf_as: conf}))
+        if first:
+            for other in also_writes:
+                other.finish()
+            step.finish()
+        barrier(self.dist)
+        return step
 
     def file(self, path: Path | str | None) -> str | None:
         """Identity of an outside file (its content), None for None."""

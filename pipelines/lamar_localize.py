@@ -51,6 +51,7 @@ from gcsa_hloc import (
 )
 from gcsa_hloc.backends import resolve_device
 from gcsa_hloc.capture import Capture, ImageRecord, read_trajectories
+from gcsa_hloc.distributed import init_distributed, on_first_rank
 from gcsa_hloc.evaluate import (POSE_THRESHOLDS, expanded_frames, lamar_pose_errors, pose_errors,
                                 pose_successes, ranked_relevance, retrieval_per_query)
 from gcsa_hloc.errors import (MAX_COUNT, FormatError, UnknownNameError, UserError, about,
@@ -221,6 +222,12 @@ class Run:
     evaluated: list[str]  # query sessions with ground truth
 
     @property
+    def device(self) -> str:
+        """The kind of device the networks run on (cpu, cuda): in the keys of their steps,
+        whose outputs it changes."""
+        return self.steps.dist.device.type
+
+    @property
     def image_dir(self) -> Path:
         return self.scene / "sessions"
 
@@ -253,8 +260,9 @@ def extract_features(run: Run, conf: dict | str) -> Step:
     """Local features of the map and query images (appended: other queries add to it)."""
     return run.steps.run(
         "features", run.args.local_features, features.main, {"conf": conf, "as_half": True},
-        conf_as=None, what="local features", append=True,
-        inputs={"images": run.steps.images(run.image_dir)}, outputs={"feature_path": "features.h5"},
+        conf_as=None, what="local features", append=True, sharded=True,
+        inputs={"images": run.steps.images(run.image_dir), "device": run.device},
+        outputs={"feature_path": "features.h5"},
         given={"image_dir": run.image_dir, "image_list": run.map_names + run.query_names,
                "overwrite": False, "device": run.args.device})
 
@@ -264,7 +272,8 @@ def describe_globally(run: Run, feats: Step, conf: dict | str) -> Step:
     return run.steps.run(
         "global", run.args.global_features, global_features.main,
         {"conf": conf, "as_half": False}, conf_as=None, what="global descriptors", append=True,
-        inputs={"features": feats, "fit": stable_hash(run.map_names)},  # the images it reads
+        inputs={"features": feats, "fit": stable_hash(run.map_names),  # the images it reads
+                "device": run.device},
         outputs={"global_path": "global-feats.h5"},
         given={"features": feats / "features.h5", "image_list": run.map_names + run.query_names,
                "fit_list": run.map_names, "image_dir": run.image_dir, "overwrite": False,
@@ -287,7 +296,8 @@ def match(run: Run, feats: Step, conf_name: str, pairs: Path, what: str) -> Step
     """Match a pairs file into the matches file of (matcher conf, features): appended."""
     return run.steps.run(
         "matches", conf_name, matching.main, matching.confs.get(conf_name, conf_name), what=what,
-        append=True, inputs={"features": feats}, outputs={"matches": "matches.h5"},
+        append=True, sharded=True, inputs={"features": feats, "device": run.device},
+        outputs={"matches": "matches.h5"},
         given={"pairs": pairs, "features": feats / "features.h5", "overwrite": False,
                "device": run.args.device})
 
@@ -303,7 +313,8 @@ def build_map(run: Run, feats: Step, glob: Step, side: Step) -> tuple[Step, Step
         "pairs", f"map-top{n}", pairs_from_gcsa.main,
         {"num_matched": n, "reranker": "none", "num_candidates": 100,
          "conf": {"frustum_filter": True}},
-        conf_as=None, what="map pairs", inputs={"descriptors": glob, "map": map_id},
+        conf_as=None, what="map pairs",
+        inputs={"descriptors": glob, "map": map_id, "device": run.device},
         outputs={"output": "pairs.txt"},
         given={"descriptors": glob / "global-feats.h5", "query_list": run.map_names,
                "db_list": run.map_names, "side_info": side / "side_info.h5",
@@ -325,14 +336,14 @@ def write_labels(scene: Path, global_descriptors: Path, features: Path, output: 
                  max_queries: int | None, select_fraction: float | None, seed: int,
                  tau2: float, min_score: float, map_session: str, query_sessions: Sequence[str],
                  device: str | None) -> None:
-    """The labels step: ground_truth.main into `output`; in `train` mode the fit / select
-    split of the map's training queries beside it."""
+    """The labels step: ground_truth.main into `output` (sharded under torchrun); in `train`
+    mode rank 0 splits the map's training queries into fit and select beside it."""
     ground_truth.main(scene, global_descriptors, features, output, mode=mode,
                       num_candidates=num_candidates, max_queries=max_queries, matcher=matcher,
                       matches=matches, seed=seed, map_session=map_session,
                       query_sessions=query_sessions, tau2=tau2, min_score=min_score,
                       device=device)
-    if select_fraction is not None:
+    if select_fraction is not None and init_distributed(device).rank == 0:
         ground_truth.split_labels(output, output.with_name("labels-fit.npz"),
                                   output.with_name("labels-select.npz"), select_fraction, seed)
 
@@ -349,13 +360,13 @@ def label(run: Run, feats: Step, glob: Step, mode: str) -> Step:
             "tau2": ground_truth.TAU2, "min_score": ground_truth.MIN_SCORE}
     label_matches = run.steps.step("matches", args.label_matcher,
                                    matching.confs.get(args.label_matcher, args.label_matcher),
-                                   features=feats)
+                                   features=feats, device=run.device)
     sessions = [args.map_session, *(run.evaluated if val else [])]
     return run.steps.run(
         "labels", f"{mode}-{args.label_matcher}", write_labels, conf, conf_as=None,
-        what=f"labels ({mode})", also_writes=[label_matches],
+        what=f"labels ({mode})", also_writes=[label_matches], sharded=True,
         inputs={"features": feats, "descriptors": glob, "matches": label_matches,
-                **run.sessions(sessions)},
+                "device": run.device, **run.sessions(sessions)},
         outputs={"output": "labels.npz"},
         given={"scene": run.scene, "global_descriptors": glob / "global-feats.h5",
                "features": feats / "features.h5", "matches": label_matches / "matches.h5",
@@ -371,7 +382,8 @@ def train_reranker(run: Run, method: str, labels: Step, glob: Step, side: Step,
     return run.steps.run(
         "train", f"{method}-{run.args.train_conf}", train.main, {"conf": conf, "method": method},
         conf_as=None, step_as="step", what=f"training ({method})",
-        inputs={"labels": labels, "descriptors": glob, "side": side}, outputs={"output": "."},
+        inputs={"labels": labels, "descriptors": glob, "side": side, "device": run.device},
+        outputs={"output": "."},
         given={"train": labels / "labels-fit.npz", "val": [labels / "labels-select.npz"],
                "global_descriptors": [glob / "global-feats.h5"],
                "side_info": side / "side_info.h5", "descriptor_conf": descriptor_conf,
@@ -397,7 +409,8 @@ def rank(run: Run, name: str, glob: Step, side: Step, checkpoint: str | None,
         {"reranker": name, "num": args.num_candidates, "num_loc": sorted(set(args.num_loc))},
         conf_as=None, what=f"re-ranking ({name})",
         inputs={"descriptors": glob, "side": side, "checkpoint": checkpoint,
-                "queries": run.sessions(list(run.queries)), "map": run.session(args.map_session)},
+                "queries": run.sessions(list(run.queries)), "map": run.session(args.map_session),
+                "device": run.device},
         outputs={"output": "pairs.txt"},
         given={"descriptors": glob / "global-feats.h5", "query_list": run.query_names,
                "db_list": run.map_names, "checkpoint": checkpoint_path,
@@ -532,10 +545,12 @@ def evaluate(run: Run, rankings: dict[str, Step], localized: dict[tuple[str, int
 
 
 def start(args: argparse.Namespace) -> Run:
-    """Read the scene and check every name and session before the first step runs."""
+    """Join the torchrun group if there is one, read the scene (rank 0 generates it) and check
+    every name and session before the first step runs."""
     timer = Timer()
+    d = init_distributed(args.device)
     with timer("scene"):
-        scene = prepare_scene(args)
+        scene = on_first_rank(d, lambda: prepare_scene(args))
     capture = Capture(scene)
     query_sessions = select_query_sessions(capture, args.queries)
     if args.map_session not in capture.session_ids:
@@ -554,7 +569,7 @@ def start(args: argparse.Namespace) -> Run:
     evaluated = [sid for sid in query_sessions if capture.session(sid).ground_truth_available()]
     for sid in sorted(set(query_sessions) - set(evaluated)):
         logger.warning("Session %s has no ground truth: its poses are written, not evaluated.", sid)
-    return Run(args, Steps(args.outputs, timer), timer, scene, capture, map_images, queries,
+    return Run(args, Steps(args.outputs, timer, d), timer, scene, capture, map_images, queries,
                evaluated)
 
 
@@ -633,10 +648,19 @@ def run(args: argparse.Namespace) -> dict:
     localized = {(name, k): localize_queries(r, ranking, k, feats, matches, sfm, reconstruction,
                                              loc_queries)
                  for name, ranking in rankings.items() for k in sorted(set(args.num_loc))}
-    labels = load_labels(labels_val / "labels.npz") if labels_val is not None else None
-    results, errors = evaluate(r, rankings, localized, labels)
     used = {"features": feats, "global": glob, "side_info": side, "matches": matches, "sfm": sfm,
             "labels_val": labels_val, "labels_train": labels_train}
+    return on_first_rank(r.steps.dist, lambda: write_report(r, rankings, localized, used,
+                                                            reconstruction))
+
+
+def write_report(r: Run, rankings: dict[str, Step], localized: dict[tuple[str, int], Step],
+                 used: dict[str, Step | None], reconstruction: pycolmap.Reconstruction) -> dict:
+    """Evaluate the localized queries and write the results JSON, the recall curves and the
+    pictures (on rank 0 under torchrun); returns the results."""
+    args, labels_val = r.args, used["labels_val"]
+    labels = load_labels(labels_val / "labels.npz") if labels_val is not None else None
+    results, errors = evaluate(r, rankings, localized, labels)
     results["steps"] = {k: v.identity for k, v in used.items() if v is not None}
     json_path = args.json or args.outputs / "results" / r.scene.name / "results.json"
     report.write_json(json_path, results)
@@ -650,8 +674,8 @@ def run(args: argparse.Namespace) -> dict:
                 [q for sid in r.evaluated for q in r.queries[sid]],
                 {n: s / "pairs.txt" for n, s in rankings.items()},
                 {n: s / "results.txt" for (n, top), s in localized.items() if top == k}, labels,
-                reconstruction, feats / "features.h5", matches / "matches.h5",
-                glob / "global-feats.h5", k)
+                reconstruction, used["features"] / "features.h5",
+                used["matches"] / "matches.h5", used["global"] / "global-feats.h5", k)
     print(report.localization_table(results, POSE_THRESHOLDS))
     print(r.timer.summary())
     logger.info("Results in %s.", json_path)

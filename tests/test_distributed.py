@@ -1,6 +1,7 @@
 """Steps sharded under torchrun (2 gloo processes on the CPU) write the same hloc files as one
 process: features, matching (mnn and LightGlue) and the labels' matching and scoring; a resumed
-run computes only what is missing; no part file is left behind."""
+run computes only what is missing; no part file is left behind. The whole main job under
+torchrun shares those steps, runs the others on rank 0 and writes a single process's results."""
 import json
 import os
 import subprocess
@@ -14,7 +15,7 @@ import pytest
 
 from gcsa_hloc import distributed, features, matching
 from gcsa_hloc.io import H5Appender, list_h5_names, write_pairs
-from helpers import step_inputs
+from helpers import PIPELINE_ARGS, step_inputs
 
 # Runs a list of step calls (one JSON spec) and writes how many images / pairs this process
 # computed per job to <calls>.<rank>; the same script runs with and without torchrun.
@@ -56,6 +57,19 @@ SMALL = {**features.confs["aliked-n16"], "preprocessing": {"resize_max": 160}}  
 MNN = {"output": "matches-mnn", "model": {**matching.confs["mnn"]["model"], "batch_size": 4}}
 
 
+def launch(args: list, world: int, timeout: int = 300) -> subprocess.CompletedProcess:
+    """Run `python [torchrun in world processes] args`, one torch thread each; it must end."""
+    launcher = ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(world)]
+    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
+    proc = subprocess.run(
+        [sys.executable, *(launcher if world > 1 else []), *map(str, args)],
+        capture_output=True, text=True, timeout=timeout,
+        env={**env, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore",
+             "PYTHONPATH": os.pathsep.join(sys.path)})
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return proc
+
+
 def run_steps(folder: Path, jobs: list, world: int) -> dict[str, int]:
     """Run the jobs in `world` processes (torchrun when > 1); images / pairs computed per job,
     summed over the ranks."""
@@ -63,14 +77,7 @@ def run_steps(folder: Path, jobs: list, world: int) -> dict[str, int]:
     (folder / "driver.py").write_text(DRIVER)
     spec = folder / "spec.json"
     spec.write_text(json.dumps({"jobs": jobs, "calls": str(folder / "calls")}))
-    launcher = ["-m", "torch.distributed.run", "--standalone", "--nproc_per_node", str(world)]
-    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
-    proc = subprocess.run(
-        [sys.executable, *(launcher if world > 1 else []), str(folder / "driver.py"), str(spec)],
-        capture_output=True, text=True, timeout=300,
-        env={**env, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore",
-             "PYTHONPATH": os.pathsep.join(sys.path)})
-    assert proc.returncode == 0, proc.stderr[-4000:]
+    launch([folder / "driver.py", spec], world)
     total: dict[str, int] = {}
     for rank in range(world):
         for name, n in json.loads((folder / f"calls.{rank}").read_text()).items():
@@ -229,3 +236,22 @@ def test_one_process_needs_no_group():
     distributed.barrier(d)
     assert distributed.broadcast(d, [1]) == [1]
     assert distributed.on_first_rank(d, lambda: 7) == 7
+
+
+def test_main_job_under_torchrun_writes_one_process_results(good, tmp_path):
+    """`torchrun --nproc_per_node 2 -m pipelines.lamar_localize` with the shared tiny run's
+    flags: the same results.json, the features and both matchers' work shared by the ranks,
+    each training and each report written once, no part file left."""
+    out = tmp_path / "outputs"
+    proc = launch(["-m", "pipelines.lamar_localize", "--scene_dir", good.scene, "--outputs", out,
+                   "--reranker", "all", "--oracle", *PIPELINE_ARGS], 2, timeout=900)
+    assert json.loads((out / "results" / good.scene.name / "results.json").read_text()) == \
+        json.loads(good.results_json.read_text())
+    log = proc.stderr.splitlines()
+    for shared in ("Extracting aliked features", "Matching", "with mnn", "with lightglue"):
+        ranks = {r for r in (0, 1) if any(shared in line and f"(rank {r} of 2," in line
+                                          for line in log)}
+        assert ranks == {0, 1}, shared
+    assert sum(" INFO] Wrote " in line and line.endswith(".pt.") for line in log) == 2  # gcsa, csa
+    assert proc.stdout.count("Time per step:") == 1
+    no_parts(out)
