@@ -6,10 +6,12 @@ from a checkpoint): side affinities from the side information plus the network. 
 synthetic: a 3-floor 60 m x 40 m building, each query's candidates spread around a few spots
 (random headings, 300 radio sources, ~30 observed per image). `--worst_case` puts every
 candidate within 2 r on one floor (every FoV pair evaluated exactly). Timings of the three
-variants are interleaved in one run and the ratios printed, at each torch thread count, idle and
-with a busy second process (`--loads`: its threads); the reference pays 15x (TITAN V).
+variants are interleaved in one run, at each torch thread count, idle and with a busy second
+process (`--loads`: its threads); the reference pays 15x (TITAN V). A variant's ratio is the
+median over the rounds of its time divided by visual-only's in the same round: a load that
+changes between rounds changes both alike.
 
-    python -m benchmarks.rerank_speed [--batches 6] [--worst_case] [--threads 1 2] [--loads 0 2]
+    python -m benchmarks.rerank_speed [--batches 12] [--worst_case] [--threads 1 2] [--loads 0 2]
 """
 from __future__ import annotations
 
@@ -76,7 +78,7 @@ def time_steps(steps: dict, batches: int) -> dict[str, list[float]]:
     return times
 
 
-def main(batches: int = 6, worst_case: bool = False, threads: tuple[int, ...] = (1, 2),
+def main(batches: int = 12, worst_case: bool = False, threads: tuple[int, ...] = (1, 2),
          loads: tuple[int, ...] = (0, 2)) -> dict[tuple[int, int], dict[str, float]]:
     gen = torch.Generator().manual_seed(0)
     n_img = B * (K + 1)
@@ -104,27 +106,29 @@ def main(batches: int = 6, worst_case: bool = False, threads: tuple[int, ...] = 
     print(f"CPU ({os.cpu_count()} cores), torch {torch.__version__}; batch {B}, K=L={K}, "
           f"D={D}->{D0}, Dbar={DBAR}, {HEADS} heads, {batches} batches; "
           f"{'worst-case' if worst_case else 'clustered'} poses: {100 * frac:.0f}% of the FoV pairs "
-          "within 2r and 3 m height. Per query: median (best) ms; ratio = median / visual's.")
-    medians = {}
+          "within 2r and 3 m height. Per query: median (best) ms; ratio: median of each "
+          "round's time / visual's.")
+    ratios = {}
     for load in loads:
         with busy(load):
             for n in threads:
                 torch.set_num_threads(n)
                 times = time_steps(steps, batches)
                 median = {k: statistics.median(v) for k, v in times.items()}
-                medians[load, n] = median
+                ratios[load, n] = {k: statistics.median(t / v for t, v in zip(ts, times["visual"]))
+                                    for k, ts in times.items()}
                 print(f"{n} torch threads, {load_label(load)}:")
                 for label, ts in times.items():
-                    ratio = (f"  {median[label] / median['visual']:4.2f}x visual"
+                    ratio = (f"  {ratios[load, n][label]:4.2f}x visual"
                              if label in VARIANTS else "")
                     print(f"  {label:<20} {1000 * median[label] / B:7.2f} "
                           f"({1000 * min(ts) / B:7.2f}){ratio}")
-    return medians
+    return ratios
 
 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--batches", type=int, default=6)
+    parser.add_argument("--batches", type=int, default=12)
     parser.add_argument("--worst_case", action="store_true")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch threads")
     parser.add_argument("--loads", type=int, nargs="+", default=[0, 2],

@@ -30,13 +30,17 @@ import io
 import pickle
 import zipfile
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence, Union
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .errors import FormatError, UserError, existing_file
+from .threads import beside
+
+# Side affinities of a batch, or a function that computes them (`GCSA.member_outputs`).
+Affinities = Union[Sequence[Tensor], Callable[[], Sequence[Tensor]]]
 from .io import atomic_path
 
 CONSTRUCTOR_ARGS = (
@@ -213,25 +217,30 @@ class GCSA(Refiner):
         """
         return self.member_outputs(desc, affinities)[0]
 
-    def member_outputs(self, desc: Tensor, affinities: Sequence[Tensor] = ()) -> list[Tensor]:
-        """`forward` of every member (one for a single model), the input computed once."""
+    def member_outputs(self, desc: Tensor, affinities: Affinities = ()) -> list[Tensor]:
+        """`forward` of every member (one for a single model), the input computed once.
+        `affinities` may be a function that computes them: it runs on a thread of its own while
+        the descriptors are projected (`threads.beside`)."""
         if desc.dim() != 3 or desc.shape[1] - 1 < self.K:
             raise ValueError(
                 f"Descriptors must be (B, 1+N, D) with N >= K={self.K}, got {tuple(desc.shape)}."
             )
+        pending = beside(affinities) if callable(affinities) else None
         x = self.project(desc)
+        if pending is not None:
+            affinities = pending.result()
         if len(self.layers) == 0:
             return [x[:, : self.K + 1]]
         a = self.affinity_features(x, affinities)
         return [self.refine(a), *(member.refine(a) for member in self.members)]
 
-    def member_scores(self, desc: Tensor, affinities: Sequence[Tensor] = ()) -> list[Tensor]:
+    def member_scores(self, desc: Tensor, affinities: Affinities = ()) -> list[Tensor]:
         """Per member, the cosine similarity (B, K) of each top-K candidate with the refined
         query (what the AP loss of each member reads)."""
         return [(out[:, 1:] @ out[:, :1].transpose(1, 2)).squeeze(-1)
                 for out in self.member_outputs(desc, affinities)]
 
-    def scores(self, desc: Tensor, affinities: Sequence[Tensor] = ()) -> Tensor:
+    def scores(self, desc: Tensor, affinities: Affinities = ()) -> Tensor:
         """Cosine similarity (B, K) of each of the top K candidates with the refined query,
         averaged over the members of an ensemble."""
         scores = self.member_scores(desc, affinities)

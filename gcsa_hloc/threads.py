@@ -7,7 +7,7 @@ import contextlib
 import os
 import threading
 from collections import deque
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Callable, Iterable, Iterator, Sequence, TypeVar
 
 import torch
@@ -18,6 +18,7 @@ R = TypeVar("R")
 _scope = threading.local()  # .threads: the torch thread count outside the outermost block
 _pools: dict[int, ThreadPoolExecutor] = {}
 _pools_lock = threading.Lock()
+_POOL_PREFIX = "gcsa-chunks"  # the names of the pools' threads
 
 
 @contextlib.contextmanager
@@ -67,7 +68,7 @@ os.register_at_fork(after_in_child=_forget_pools)
 def _pool(workers: int) -> ThreadPoolExecutor:
     with _pools_lock:
         if workers not in _pools:
-            _pools[workers] = ThreadPoolExecutor(workers, "gcsa-chunks", _one_thread_worker)
+            _pools[workers] = ThreadPoolExecutor(workers, _POOL_PREFIX, _one_thread_worker)
         return _pools[workers]
 
 
@@ -94,6 +95,17 @@ def spread(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
         if workers <= 1:
             return [fn(item) for item in items]
         return list(_pool(workers).map(fn, items))
+
+
+def beside(fn: Callable[[], R]) -> Future:
+    """Start fn() on a thread of its own, its torch ops serial, and return its Future: the
+    caller goes on meanwhile (e.g. a network's first layer on the intra-op threads), one
+    hand-over per call. Called on such a thread itself, fn runs right away."""
+    if threading.current_thread().name.startswith(_POOL_PREFIX):
+        done: Future = Future()
+        done.set_result(fn())
+        return done
+    return _pool(1).submit(fn)
 
 
 def spread_batch(fn: Callable[[slice], Tensor], size: int, device: torch.device,

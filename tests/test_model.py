@@ -1,4 +1,6 @@
 """The GCSA network: shapes, zero-layer stage 1, tail order, checkpoint layout and reload."""
+import threading
+
 import pytest
 import torch
 import torch.nn.functional as F
@@ -61,6 +63,22 @@ def test_affinity_cuts_db_only_and_with_query():
     torch.testing.assert_close(db_part[:, 1:], db[:, :K, :L])
     torch.testing.assert_close(a[:, :, 2 * L + 1:], wq[:, : K + 1, : L + 1])
     assert m(d, [db, wq]).shape == (B, 1 + K, 24)
+
+
+def test_affinities_computed_beside_the_projection_give_the_same_scores():
+    """A function given for the affinities runs on another thread while the descriptors are
+    projected, and the scores are those of the affinities given as tensors, bit for bit."""
+    m, d = _model(aff_dim=L + (L + 1)), _desc()
+    affs = [torch.rand(B, N, N), torch.rand(B, 1 + N, 1 + N)]
+    ran_on = []
+
+    def affinities():
+        ran_on.append(threading.current_thread())
+        return affs
+
+    with torch.no_grad():
+        assert torch.equal(m.scores(d, affinities), m.scores(d, affs))
+    assert len(ran_on) == 1 and ran_on[0] is not threading.current_thread()
 
 
 def test_wrong_affinities_raise():

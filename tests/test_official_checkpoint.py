@@ -57,9 +57,11 @@ def official_ckpt(path, stage: int):
 
 
 def fed_affinities(reranker, monkeypatch) -> list:
-    """Records the affinities the re-ranker's network is given."""
+    """Records the affinities the re-ranker's network is given (computed, where it is given the
+    function that computes them)."""
     fed, scores = [], reranker.model.scores
-    monkeypatch.setattr(reranker.model, "scores", lambda d, a: fed.append(a) or scores(d, a))
+    monkeypatch.setattr(reranker.model, "scores",
+                        lambda d, a: fed.append(a() if callable(a) else a) or scores(d, a))
     return fed
 
 

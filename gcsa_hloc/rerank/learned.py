@@ -134,12 +134,13 @@ class GCSAReranker(Reranker):
         K = self.model.K
         B, N = candidates.shape[:2]
         desc = torch.cat([query[:, None], candidates[:, :K]], 1).to(self.device, torch.float32)
-        affs = []
-        if self.affinity:
+        def affinities() -> list[Tensor]:  # computed while the network projects `desc`
             affs = batch_affinities(self.affinity, side, index[:, : K + 1], 0.0, self.affinity_conf)
-            affs = [a.to(self.device) for a in affs]
+            return [a.to(self.device) for a in affs]
+
         with torch.no_grad():
-            sim = self.model.scores(desc, affs).float().to(candidates.device)
+            sim = self.model.scores(desc, affinities if self.affinity else []).float().to(
+                candidates.device)
         head = order_by(sim)
         tail = torch.arange(K, N, device=candidates.device).expand(B, -1)
         rest = torch.einsum("bnd,bd->bn", candidates[:, K:].float(), query.float())
