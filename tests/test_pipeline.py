@@ -35,6 +35,16 @@ def report_dir(out, scene):
     return out / "results" / scene.name
 
 
+def test_step_times_are_written_beside_the_results(run):
+    """timings.json holds the wall seconds of every step that ran, as the printed summary."""
+    scene, out, _ = run
+    seconds = json.loads((report_dir(out, scene) / "timings.json").read_text())["seconds"]
+    for step in ("scene", "local features", "map matching", "labels (train)", "training (gcsa)",
+                 "re-ranking (gcsa)", "query matching", "localization", "pictures"):
+        assert seconds[step] > 0, step
+    assert seconds["training (csa)"] > 0  # every re-ranker's own steps
+
+
 def test_json_schema(run):
     scene, out, results = run
     on_disk = json.loads((report_dir(out, scene) / "results.json").read_text())

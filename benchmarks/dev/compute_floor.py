@@ -1,20 +1,24 @@
 """The least time the first command's two network steps can take on this machine at today's
-confs: ALIKED on every image and LightGlue on every matched pair, at their measured cost per
-item run one item per thread (as features.py and matching.py run them), against a 4-minute
-budget for the whole cold run. And why they cost what they cost: LightGlue's share
-of time in matrix products, and the rate of a product of LightGlue's shape against a large one
-(how near this CPU's arithmetic peak it already runs).
+confs: ALIKED on every image and LightGlue on every matched pair (map pairs and query pairs
+sampled apart: they cost differently), at their measured cost per item run one item per thread
+(as features.py and matching.py run them); and the run's own steps against it: the ratio of
+its total to that floor, and of everything else (scene, labels, training, I/O, localization,
+pictures, the networks' per-item overhead) to the floor. And why the networks cost what they
+cost: LightGlue's share of time in matrix products, and the rate of a product of LightGlue's
+shape against a large one (how near this CPU's arithmetic peak it already runs).
 
     python -m benchmarks.dev.compute_floor --outputs outputs [--scene_dir DIR] [--num_images 48]
         [--num_pairs 80]
 
-`--outputs` is the folder of a finished `pipelines.lamar_localize` run: its image and
-LightGlue pair counts are read from its features and matches files, and a sample of its images
-and of its map and top-10 query pairs is timed (nothing is written). Run on an otherwise idle machine.
+`--outputs` is the folder of a finished cold `pipelines.lamar_localize` run: its image and
+LightGlue pair counts are read from its features, pairs and matches files, its step times from
+its `timings.json`, and a sample of its images and of its map and top-10 query pairs is timed
+(nothing is written). Run on an otherwise idle machine.
 """
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 from typing import Callable
@@ -24,12 +28,14 @@ import torch
 from benchmarks.dev.item_threads import run_inputs
 from benchmarks.dev.step_revisions import one
 
-from gcsa_hloc import features, matching
-from gcsa_hloc.io import list_h5_names
+from gcsa_hloc import features
+from gcsa_hloc.io import list_h5_names, read_pairs
 from gcsa_hloc.threads import spread_items
 
-MATCHED_PAIRS = ("map-*/pairs.txt", "query-*/pairs-top10.txt")  # what LightGlue matched
-BUDGET = 240.0  # seconds: the goal for the whole cold run, scene generation included
+MAP_PAIRS, QUERY_PAIRS = "map-*/pairs.txt", "query-*/pairs-top10.txt"  # what LightGlue matched
+NETWORK_STEPS = {"local features": "ALIKED", "map matching": "LightGlue (map)",
+                 "query matching": "LightGlue (query)"}
+GOAL = 1.3  # the cold run's steps within this factor of the floor (issue 30)
 # Self-time of these ops is "matrix products": LightGlue's linear layers and attention.
 PRODUCTS = ("aten::addmm", "aten::mm", "aten::bmm", "aten::baddbmm",
             "aten::_scaled_dot_product_flash_attention_for_cpu")
@@ -71,18 +77,22 @@ def gflops(m: int, k: int, n: int, repeat: int, rounds: int = 3) -> float:
     return 2 * m * k * n * repeat / best / 1e9
 
 
-def run_counts(outputs: Path) -> tuple[int, int]:
-    """(images in the run's features file, pairs in its LightGlue matches file)."""
+def run_counts(outputs: Path) -> tuple[int, int, int]:
+    """(images in the run's features file, map pairs and query pairs in its LightGlue matches
+    file): a pair is matched once whatever its order or how many pairs files name it."""
     features, lightglue = (one(outputs, p) for p in ("features/*/features.h5",
                                                      "matches/*lightglue*/matches.h5"))
-    return len(list_h5_names(features)), len(list_h5_names(lightglue))
+    map_pairs = {frozenset(p) for p in read_pairs(one(outputs, f"pairs/{MAP_PAIRS}"))}
+    n_pairs = len(list_h5_names(lightglue))
+    return len(list_h5_names(features)), len(map_pairs), n_pairs - len(map_pairs)
 
 
 def main(outputs: Path, num_images: int, num_pairs: int, scene_dir: Path | None = None) -> None:
-    n_images, n_pairs = run_counts(outputs)
-    conf, extractor, images, matcher, inputs = run_inputs(outputs, num_images, num_pairs,
-                                                          pair_files=MATCHED_PAIRS,
-                                                          scene_dir=scene_dir)
+    n_images, n_map, n_query = run_counts(outputs)
+    conf, extractor, images, matcher, map_inputs = run_inputs(
+        outputs, num_images, num_pairs, pair_files=[MAP_PAIRS], scene_dir=scene_dir)
+    query_inputs = run_inputs(outputs, 2, num_pairs, pair_files=[QUERY_PAIRS],
+                              scene_dir=scene_dir)[4]
 
     def extract(image: np.ndarray) -> dict:
         return features.extract_image(extractor, image, conf)
@@ -91,19 +101,38 @@ def main(outputs: Path, num_images: int, num_pairs: int, scene_dir: Path | None 
         return matcher(*pair)
 
     threads = torch.get_num_threads()
-    s_image, s_pair = seconds_per_item(extract, images), seconds_per_item(match, inputs)
+    per_item = {"local features": seconds_per_item(extract, images),
+                "map matching": seconds_per_item(match, map_inputs),
+                "query matching": seconds_per_item(match, query_inputs)}
+    counts = {"local features": n_images, "map matching": n_map, "query matching": n_query}
+    floor = {k: counts[k] * per_item[k] for k in counts}
+    total_floor = sum(floor.values())
+    print(f"{outputs}: {n_images} images, {n_map} + {n_query} LightGlue map + query pairs; "
+          f"{threads} torch threads, one item per thread, best of 2 rounds over {len(images)} "
+          f"images / {len(map_inputs)} + {len(query_inputs)} pairs")
+    for step, net in NETWORK_STEPS.items():
+        print(f"  {net:<20} {per_item[step]:.4f} s per item x {counts[step]:5d} -> "
+              f"{floor[step]:6.1f} s")
+    print(f"  floor: both networks {total_floor:6.1f} s")
+    timings = sorted(outputs.glob("results/*/timings.json"))
+    if len(timings) == 1:
+        seconds = json.loads(timings[0].read_text())["seconds"]
+        total = sum(seconds.values())
+        rest = {k: v for k, v in seconds.items() if k not in NETWORK_STEPS}
+        overhead = {k: seconds.get(k, 0.0) - floor[k] for k in NETWORK_STEPS}
+        print(f"The run's steps ({timings[0]}): {total:.1f} s = {total / total_floor:.2f}x the "
+              f"floor (goal {GOAL}x); all but the networks' arithmetic "
+              f"{total - total_floor:.1f} s = {(total - total_floor) / total_floor:.2f}x the floor "
+              f"(goal {GOAL - 1:.1f}x, {(GOAL - 1) * total_floor:.1f} s):")
+        for k, v in overhead.items():
+            print(f"  {k:<22} {seconds.get(k, 0.0):6.1f} s, {v:+6.1f} s over its floor")
+        for k, v in sorted(rest.items(), key=lambda kv: -kv[1]):
+            print(f"  {k:<22} {v:6.1f} s")
     torch.set_num_threads(1)
-    share = product_share(match, inputs[:20])
+    share = product_share(match, map_inputs[:20])
     dim = matcher.model.conf.descriptor_dim
-    kpts = int(np.median([len(f["keypoints"]) for pair in inputs for f in pair]))
+    kpts = int(np.median([len(f["keypoints"]) for pair in map_inputs for f in pair]))
     small, large = gflops(kpts, dim, 2 * dim, 2000), gflops(2048, 2048, 2048, 5)
-    floor = n_images * s_image + n_pairs * s_pair
-    print(f"{outputs}: {n_images} images, {n_pairs} LightGlue pairs; {threads} torch threads, "
-          f"one item per thread, best of 2 rounds over {len(images)} images / {len(inputs)} pairs")
-    print(f"  {features.DEFAULT_CONF:<22} {s_image:.4f} s per image -> {n_images * s_image:6.1f} s")
-    print(f"  {matching.DEFAULT_CONF:<22} {s_pair:.4f} s per pair  -> {n_pairs * s_pair:6.1f} s")
-    print(f"  both network steps     {floor:6.1f} s = {floor / BUDGET:.2f}x the {BUDGET:.0f} s "
-          "budget of the whole cold run")
     print(f"LightGlue, 1 thread: {100 * share:.0f} % of its time in matrix products; a "
           f"({kpts} x {dim}) x ({dim} x {2 * dim}) product runs at {small:.0f} GFLOP/s, "
           f"{small / large:.2f}x a 2048^3 product's {large:.0f} GFLOP/s")
