@@ -70,7 +70,7 @@ def run_scene(name: str, folder: Path) -> tuple[dict[str, float], float]:
     subprocess.run([sys.executable, "-m", "pipelines.lamar_localize", "--reranker", *RERANKERS,
                     "--outputs", str(folder), *flags], check=True)
     wall = time.perf_counter() - start
-    seconds = json.loads(one(folder, "results/*/timings.json").read_text())["seconds"]
+    seconds = json.loads(one(folder, "results/*/results-timings.json").read_text())["seconds"]
     seconds = {k: v + extra.get(k, 0.0) for k, v in {"scene": 0.0, **seconds}.items()}
     record.write_text(json.dumps({"seconds": seconds, "wall": wall}, indent=2) + "\n")
     return seconds, wall

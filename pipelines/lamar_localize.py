@@ -15,7 +15,7 @@ session files, and the keys of the steps before it. A re-run with the same input
 nothing, a changed input recomputes what depends on it, and h5 outputs are appended in place
 (locked, resumable), so concurrent runs into one `--outputs` share their work safely. The
 report goes to `--outputs/results/<scene folder name>/`, with the wall time of each step that ran
-(`timings.json`: the printed "Time per step").
+(`results-timings.json` beside `results.json`: the printed "Time per step").
 
 `--device` (default: CUDA when available) is passed to every step that runs a network. On CUDA
 the labels are matched with LightGlue (`--matcher`, the mission's ground truth) and GCSA trains
@@ -679,7 +679,8 @@ def write_report(r: Run, rankings: dict[str, Step], localized: dict[tuple[str, i
                 used["matches"] / "matches.h5", used["global"] / "global-feats.h5", k)
     print(report.localization_table(results, POSE_THRESHOLDS))
     print(r.timer.summary())
-    report.write_json(json_path.with_name("timings.json"), {"seconds": r.timer.times})
+    report.write_json(json_path.with_name(f"{json_path.stem}-timings.json"),
+                      {"seconds": r.timer.times})
     logger.info("Results in %s.", json_path)
     return results
 

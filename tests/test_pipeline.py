@@ -36,9 +36,10 @@ def report_dir(out, scene):
 
 
 def test_step_times_are_written_beside_the_results(run):
-    """timings.json holds the wall seconds of every step that ran, as the printed summary."""
+    """results-timings.json holds the wall seconds of every step that ran, as printed."""
     scene, out, _ = run
-    seconds = json.loads((report_dir(out, scene) / "timings.json").read_text())["seconds"]
+    timings = report_dir(out, scene) / "results-timings.json"
+    seconds = json.loads(timings.read_text())["seconds"]
     for step in ("scene", "local features", "map matching", "labels (train)", "training (gcsa)",
                  "re-ranking (gcsa)", "query matching", "localization", "pictures"):
         assert seconds[step] > 0, step

@@ -171,7 +171,8 @@ def test_no_pictures_flag(pictures, tmp_path):
     json_path = tmp_path / "report" / "results.json"
     lamar_localize.main(["--scene_dir", str(scene), "--outputs", str(out), *ARGS,
                          "--json", str(json_path), "--no_pictures"])
-    assert sorted(p.name for p in json_path.parent.iterdir()) == ["results.json", "results.png"]
+    assert sorted(p.name for p in json_path.parent.iterdir()) == [
+        "results-timings.json", "results.json", "results.png"]
 
 
 def test_cli_writes_each_picture(pictures, tmp_path):

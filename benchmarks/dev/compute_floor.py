@@ -12,7 +12,7 @@ shape against a large one (how near this CPU's arithmetic peak it already runs).
 
 `--outputs` is the folder of a finished cold `pipelines.lamar_localize` run: its image and
 LightGlue pair counts are read from its features, pairs and matches files, its step times from
-its `timings.json`, and a sample of its images and of its map and top-10 query pairs is timed
+its `results-timings.json`, and a sample of its images and of its map and top-10 query pairs is timed
 (nothing is written). Run on an otherwise idle machine.
 """
 from __future__ import annotations
@@ -114,7 +114,7 @@ def main(outputs: Path, num_images: int, num_pairs: int, scene_dir: Path | None 
         print(f"  {net:<20} {per_item[step]:.4f} s per item x {counts[step]:5d} -> "
               f"{floor[step]:6.1f} s")
     print(f"  floor: both networks {total_floor:6.1f} s")
-    timings = sorted(outputs.glob("results/*/timings.json"))
+    timings = sorted(outputs.glob("results/*/results-timings.json"))
     if len(timings) == 1:
         seconds = json.loads(timings[0].read_text())["seconds"]
         total = sum(seconds.values())
