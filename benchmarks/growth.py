@@ -1,7 +1,7 @@
 """How the main job's cost grows with the scene: a cold run on the tiny, default and large
 presets and on a 4-floor scene of another seed, the seconds per item of every step (per image,
-pair or query; the pictures per run, a fixed set), the exponent of the total in the number of images, and each step's cost per
-item on the large scene against the default one.
+pair or query; the pictures per run, a fixed set), the exponent of the total in the number of
+images, and each step's cost per item on the large scene against the default one.
 
     python -m benchmarks.growth --outputs growth [--scenes tiny default large floors4]
 
@@ -14,15 +14,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from benchmarks.dev.step_revisions import one
 
 from gcsa_hloc.io import list_h5_names, read_pairs
+from gcsa_hloc.report import write_json
 
 # name: (flags of the main job, flags of gcsa_hloc.synthetic for a scene made first, or None)
 SCENES = {
@@ -44,14 +45,6 @@ UNITS = {
 FLAT = 1.3  # per-item costs from default to large must stay within this factor
 
 
-def one(folder: Path, pattern: str) -> Path:
-    """The single path below `folder` matching `pattern`."""
-    found = sorted(folder.glob(pattern))
-    if len(found) != 1:
-        sys.exit(f"error: {folder} holds {len(found)} paths matching {pattern}, expected one")
-    return found[0]
-
-
 def run_scene(name: str, folder: Path) -> tuple[dict[str, float], float]:
     """Step seconds and the wall time (process starts included) of a cold run of `name` in
     `folder`, or those a finished run there recorded."""
@@ -63,17 +56,22 @@ def run_scene(name: str, folder: Path) -> tuple[dict[str, float], float]:
     extra, start = {}, time.perf_counter()
     if generate is not None:
         scene = folder / "scene" / "synth-seed1-floors4"
-        subprocess.run([sys.executable, "-m", "gcsa_hloc.synthetic", "--output", str(scene),
-                        *generate], check=True)
+        run_module(["gcsa_hloc.synthetic", "--output", str(scene), *generate])
         extra = {"scene": time.perf_counter() - start}
         flags = [*flags, "--scene_dir", str(scene)]
-    subprocess.run([sys.executable, "-m", "pipelines.lamar_localize", "--reranker", *RERANKERS,
-                    "--outputs", str(folder), *flags], check=True)
+    run_module(["pipelines.lamar_localize", "--reranker", *RERANKERS, "--outputs", str(folder),
+                *flags])
     wall = time.perf_counter() - start
     seconds = json.loads(one(folder, "results/*/results-timings.json").read_text())["seconds"]
     seconds = {k: v + extra.get(k, 0.0) for k, v in {"scene": 0.0, **seconds}.items()}
-    record.write_text(json.dumps({"seconds": seconds, "wall": wall}, indent=2) + "\n")
+    write_json(record, {"seconds": seconds, "wall": wall})
     return seconds, wall
+
+
+def run_module(argv: list[str]) -> None:
+    """`python -m argv`; a failure ends the benchmark in one line (the run printed why)."""
+    if subprocess.run([sys.executable, "-m", *argv]).returncode:
+        sys.exit(f"error: python -m {' '.join(argv)} failed")
 
 
 def pair_count(*files: Path) -> int:
@@ -149,8 +147,8 @@ def main(outputs: Path, names: list[str]) -> None:
         print(f"total ~ images^{exponent(images, [totals[n] for n in names]):.2f} over "
               f"{', '.join(names)}")
         if {"large", "default"} <= set(names):
-            scale = math.log(counts["large"]["image"] / counts["default"]["image"])
-            print(f"default -> large: {math.exp(scale):.2f}x the images, "
+            scale = counts["large"]["image"] / counts["default"]["image"]
+            print(f"default -> large: {scale:.2f}x the images, "
                   f"{totals['large'] / totals['default']:.2f}x the steps' time")
 
 

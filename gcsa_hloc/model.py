@@ -37,11 +37,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .errors import FormatError, UserError, existing_file
+from .io import atomic_path
 from .threads import beside
 
 # Side affinities of a batch, or a function that computes them (`GCSA.member_outputs`).
 Affinities = Union[Sequence[Tensor], Callable[[], Sequence[Tensor]]]
-from .io import atomic_path
 
 CONSTRUCTOR_ARGS = (
     "input_dim", "proj_dim", "output_dim", "K", "L", "num_layers", "num_heads", "aff_dim",

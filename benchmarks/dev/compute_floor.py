@@ -12,8 +12,8 @@ shape against a large one (how near this CPU's arithmetic peak it already runs).
 
 `--outputs` is the folder of a finished cold `pipelines.lamar_localize` run: its image and
 LightGlue pair counts are read from its features, pairs and matches files, its step times from
-its `results-timings.json`, and a sample of its images and of its map and top-10 query pairs is timed
-(nothing is written). Run on an otherwise idle machine.
+its `results-timings.json`, and a sample of its images and of its map and top-10 query pairs
+is timed (nothing is written). Run on an otherwise idle machine.
 """
 from __future__ import annotations
 

@@ -134,6 +134,7 @@ class GCSAReranker(Reranker):
         K = self.model.K
         B, N = candidates.shape[:2]
         desc = torch.cat([query[:, None], candidates[:, :K]], 1).to(self.device, torch.float32)
+
         def affinities() -> list[Tensor]:  # computed while the network projects `desc`
             affs = batch_affinities(self.affinity, side, index[:, : K + 1], 0.0, self.affinity_conf)
             return [a.to(self.device) for a in affs]
