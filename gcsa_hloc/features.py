@@ -36,7 +36,7 @@ from .distributed import h5_share, init_distributed, on_first_rank, rank_note
 from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, command,
                      existing_dir, existing_file, output_dir, positive)
 from .io import check_h5_output, output_path, read_image_list
-from .threads import spread_items
+from .threads import network_time, spread_items
 
 confs = {
     "aliked-n16": {
@@ -147,14 +147,16 @@ def extract_image(model: torch.nn.Module, image: np.ndarray, conf: dict) -> dict
     resized, scale = resize_image(image, conf.get("preprocessing", {}).get("resize_max"))
     tensor = torch.from_numpy(resized).permute(2, 0, 1)[None].float().div(255)
     tensor = tensor.to(next(model.parameters()).device)
-    pred = model({"image": tensor})
-    kp = pred["keypoints"][0].cpu().numpy().astype(np.float64)
+    with network_time():  # up to the copies to the CPU, which wait for a GPU's work
+        pred = {k: v[0].cpu() for k, v in model({"image": tensor}).items()
+                if k in ("keypoints", "descriptors", "keypoint_scores")}
+    kp = pred["keypoints"].numpy().astype(np.float64)
     kp = (kp + 0.5) * scale - 0.5
     noise = DETECTION_NOISE[conf["model"]["name"]]
     return {
         "keypoints": kp.astype(np.float32),
-        "descriptors": pred["descriptors"][0].T.cpu().numpy(),
-        "keypoint_scores": pred["keypoint_scores"][0].cpu().numpy(),
+        "descriptors": pred["descriptors"].T.numpy(),
+        "keypoint_scores": pred["keypoint_scores"].numpy(),
         "image_size": np.array([w, h], np.int64),
         "uncertainty": float(noise * scale.mean()),
     }

@@ -24,8 +24,10 @@ float32 Sampson scores, `similarity` (Q, N) float32 retrieval scores. `num_pos` 
 relevant images among the N labelled candidates (the reference counts the whole database,
 which would need every query matched against every database image). Beside it:
 `<stem>-pairs.txt` (the labelled pairs), `<stem>-scores.txt` (`query db score num_matches` per
-pair) and the matches file. CPU knobs: `num_candidates` (N) and `max_queries` (a deterministic
-random subset of the queries); the `mnn` matcher labels ~100x faster than LightGlue.
+pair) and the matches file, except for the `mnn` matcher in one process without `--matches`,
+whose matches stay in memory (`held_in_memory`). CPU knobs: `num_candidates` (N) and
+`max_queries` (a deterministic random subset of the queries); the `mnn` matcher labels ~100x
+faster than LightGlue.
 
 The matcher runs on `device` (`--device`; default CUDA when available). Under torchrun the
 matching of the candidate pairs is sharded over the ranks (`matching.main`, whose parts rank 0
@@ -51,12 +53,14 @@ from .distributed import barrier, init_distributed
 from .errors import (UnknownNameError, UserError, as_flags, command, existing_dir, existing_file,
                      output_file, positive)
 from .geometry import fov_overlap, invert_pose, sampson_errors_of_matches
-from .io import (atomic_path, atomic_paths, check_h5_output, list_h5_names,
+from .io import (Held, atomic_path, atomic_paths, check_h5_output, list_h5_names,
                  read_global_descriptors, read_keypoints, read_matches_flat, read_model,
                  temporary_path, write_pairs)
+from .matching import batch_size, match_pairs
 from .matching import check_conf as check_matcher
 from .matching import confs as matcher_confs
 from .matching import main as match
+from .matching import resolve as resolve_matcher
 from .retrieval import (InvalidFn, combine_masks, name_mask, subsession_mask, subsession_of_name,
                         topk_similar)
 
@@ -68,7 +72,7 @@ EXCLUDE_FRAMES = 10  # reference-model labels: same-sequence candidates within t
 
 def match_sampson_errors(
     pairs: Sequence[tuple[str, str]],
-    matches: Path,
+    matches: Path | Held,
     keypoints: Mapping[str, tuple[np.ndarray, float]],
     cameras: Mapping[str, pycolmap.Camera],
     cam_to_world: Mapping[str, np.ndarray],
@@ -76,11 +80,12 @@ def match_sampson_errors(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Squared Sampson errors of all matches of `pairs` in the hloc `matches` file under the
     known poses: flat pair index (T,), keypoint indices idx0, idx1 (T,) and eps^2 (T,) in
-    pixels^2 (`geometry.sampson_errors_of_matches`). `keypoints` is `io.read_keypoints` output.
+    pixels^2 (`geometry.sampson_errors_of_matches`). `keypoints` is `io.read_keypoints` output;
+    `matches` may also be held in memory (`io.read_matches_flat`).
     """
     owner, idx0, idx1, _ = read_matches_flat(matches, pairs, min_match_score)
     eps2 = sampson_errors_of_matches(pairs, owner, idx0, idx1, keypoints, cameras, cam_to_world,
-                                     matches)
+                                     "the matches" if isinstance(matches, Mapping) else matches)
     return owner, idx0, idx1, eps2
 
 
@@ -93,12 +98,13 @@ def sampson_score(eps2: np.ndarray, owner: np.ndarray, num_pairs: int, tau2: flo
 def score_pairs(
     pairs: Sequence[tuple[str, str]],
     features: Path,
-    matches: Path,
+    matches: Path | Held,
     cameras: Mapping[str, pycolmap.Camera],
     cam_to_world: Mapping[str, np.ndarray],
     tau2: float = TAU2,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Sampson scores S (P,) and numbers of matches (P,) of pairs of posed images."""
+    """Sampson scores S (P,) and numbers of matches (P,) of pairs of posed images; `matches`: a
+    file, or matches held in memory (`matching.match_pairs`)."""
     names = sorted({n for p in pairs for n in p})
     missing = [n for n in names if n not in cameras or cam_to_world.get(n) is None]
     if missing:
@@ -191,13 +197,15 @@ def label_pairs(
 ) -> Path:
     """Match (on `device`) and Sampson-score the candidates `topk` (Q, N) of the queries;
     writes the `.npz` (layout in the module docstring) and its `-pairs.txt` / `-scores.txt`
-    companions, all three or none (the matches file is appended to in place, item by item).
+    companions, all three or none (a matches file, where the matches are not held in memory,
+    is appended to in place, item by item).
     Under torchrun every rank matches its share and rank 0 scores and writes; all return once
     the labels exist. The output paths are the caller's to check (`check_inputs`)."""
     output = Path(output)
     d = init_distributed(device)
     pairs = [(q, db_names[j]) for q, row in zip(query_names, topk) for j in row]
     stem = output.with_suffix("")
+    held = held_in_memory(matcher, matches, d.world)
     matches = default_matches(output, matcher) if matches is None else Path(matches)
     absent = sorted({n for p in pairs for n in p} - set(list_h5_names(features)))
     if absent:
@@ -215,8 +223,11 @@ def label_pairs(
     with atomic_paths(output, f"{stem}-pairs.txt", f"{stem}-scores.txt") as (
             npz_tmp, pairs_tmp, scores_tmp):
         write_pairs(pairs_tmp, pairs)
-        match(matcher, pairs_tmp, features, matches=matches, device=d.device)
-        scores, num_matches = score_pairs(pairs, features, matches, cameras, cam_to_world, tau2)
+        if held:
+            found: Path | Held = match_pairs(matcher, pairs, features, d.device)
+        else:
+            found = match(matcher, pairs_tmp, features, matches=matches, device=d.device)
+        scores, num_matches = score_pairs(pairs, features, found, cameras, cam_to_world, tau2)
         scores = scores.reshape(topk.shape).astype(np.float32)
         labels = scores >= min_score
         with open(npz_tmp, "wb") as fd:
@@ -232,6 +243,16 @@ def label_pairs(
                 output)
     barrier(d)
     return output
+
+
+def held_in_memory(matcher: str | dict, matches: Path | None, world: int) -> bool:
+    """Whether the labelling keeps its matches in memory rather than in a matches file: the
+    mnn matcher (`matching.batch_size` > 1) in one process, no matches file given. Writing and
+    reading back its tens of thousands of pairs costs about what matching them does, and they
+    take seconds to redo; LightGlue's (hours at LaMAR scale) go to a file that an interrupted
+    labelling resumes from, as do the shares of torchrun's ranks."""
+    conf, theirs = resolve_matcher(matcher)
+    return matches is None and world == 1 and not theirs and batch_size(conf["model"]) > 1
 
 
 def default_matches(output: Path, matcher: str | dict) -> Path:

@@ -12,8 +12,9 @@ Matchers:
   CPU and turns off LightGlue's adaptive depth and width, which is what makes it fast
   (docs/performance.md).
 - `mnn`: mutual nearest neighbours of the (cosine) descriptor similarities with a ratio test
-  and a minimum similarity, batched over pairs in torch; ~100x faster than LightGlue on CPU,
-  meant for labelling many candidate pairs (ground_truth.py).
+  and a minimum similarity, batched over pairs in torch (pairs of similar keypoint counts
+  together, `batch_order`; on the CPU one batch per torch thread); ~100x faster than LightGlue
+  on CPU, meant for labelling many candidate pairs (ground_truth.py).
 Where hloc is importable, its matcher confs (e.g. `superglue`, `NN-mutual`) are delegated to
 hloc. A name of ours means our conf whether or not hloc is installed (`mnn` always works): hloc's
 confs of the names we define too are `hloc:aliked+lightglue` and `hloc:disk+lightglue`.
@@ -28,7 +29,7 @@ import argparse
 import contextlib
 from collections import OrderedDict
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 import torch
@@ -40,9 +41,9 @@ from .backends import (check_known_conf, hloc_module, hloc_names, lightglue_modu
 from .distributed import h5_share, init_distributed, on_first_rank, rank_note
 from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, command,
                      existing_file, output_dir)
-from .io import (check_h5_output, list_h5_names, names_to_pair, names_to_pair_old,
-                 opened_h5, read_features, read_pairs, unique_pairs)
-from .threads import spread_items
+from .io import (check_h5_output, keypoint_counts, list_h5_names, names_to_pair,
+                 names_to_pair_old, opened_h5, read_features, read_pairs, unique_pairs)
+from .threads import network_time, spread_items
 
 confs = {
     "aliked+lightglue": {
@@ -52,6 +53,16 @@ confs = {
             "features": "aliked",
             "depth_confidence": 0.95,
             "width_confidence": 0.99,
+            "filter_threshold": 0.1,
+        },
+    },
+    "aliked+lightglue-fast": {  # LightGlue stops and prunes earlier: ~0.75x the time on a CPU
+        "output": "matches-aliked-lightglue-fast",
+        "model": {
+            "name": "lightglue",
+            "features": "aliked",
+            "depth_confidence": 0.9,
+            "width_confidence": 0.95,
             "filter_threshold": 0.1,
         },
     },
@@ -142,6 +153,21 @@ def pending_pairs(pairs: Sequence[tuple[str, str]], done: set[str]) -> list[tupl
                                            names_to_pair_old(a, b), names_to_pair_old(b, a)))]
 
 
+def batch_order(model_conf: dict, pairs: Sequence[tuple[str, str]], features: Path,
+                features_ref: Path) -> Callable[[tuple[str, str]], tuple] | None:
+    """Sort key of the pending pairs: for mnn, the keypoint counts of both images first, so
+    that the pairs of a batch pad to nearly their own sizes (name order padded every batch to
+    about twice its work); None (name order) for LightGlue, which matches one pair at a time."""
+    if batch_size(model_conf) == 1:
+        return None
+    if features_ref == features:
+        counts0 = counts1 = keypoint_counts(features, {n for pair in pairs for n in pair})
+    else:
+        counts0 = keypoint_counts(features, {a for a, _ in pairs})
+        counts1 = keypoint_counts(features_ref, {b for _, b in pairs})
+    return lambda pair: (counts0[pair[0]], counts1[pair[1]], pair)
+
+
 def check_names(pairs: Sequence[tuple[str, str]], features: Path, features_ref: Path) -> None:
     """UnknownNameError (a KeyError) naming the images of the pairs that are absent from the
     feature files."""
@@ -177,8 +203,10 @@ class LightGlueMatcher:
                 )
         data = {k: {n: t[None].to(self.device) for n, t in f.items()} for k, f in
                 (("image0", f0), ("image1", f1))}
-        pred = self.model(data)
-        return pred["matches0"][0].cpu().numpy(), pred["matching_scores0"][0].cpu().numpy()
+        with network_time():  # up to the copies to the CPU, which wait for a GPU's work
+            pred = self.model(data)
+            matches0, scores0 = pred["matches0"][0].cpu(), pred["matching_scores0"][0].cpu()
+        return matches0.numpy(), scores0.numpy()
 
 
 def _pad(tensors: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -244,22 +272,55 @@ def _iter_matches(conf: dict, pairs: list[tuple[str, str]], cache: FeatureCache,
             yield a, b, m, s
         return
     bs = batch_size(model_conf)
+
+    def match_batch(batch: tuple[list, list, list]) -> list[tuple]:
+        """A batch (pairs, features of their first and second images) -> (a, b, matches0,
+        scores0) per pair."""
+        names, f0, f1 = batch
+        d0, m0 = _pad([f["descriptors"] for f in f0])
+        d1, m1 = _pad([f["descriptors"] for f in f1])
+        matches0, scores0 = mutual_nn(d0.to(device), d1.to(device), m0.to(device), m1.to(device),
+                                      model_conf.get("ratio_threshold"),
+                                      model_conf.get("min_similarity"))
+        matches0, scores0 = matches0.cpu().numpy(), scores0.cpu().numpy()
+        return [(a, b, matches0[i, :len(f["keypoints"])], scores0[i, :len(f["keypoints"])])
+                for i, ((a, b), f) in enumerate(zip(names, f0))]
+
+    # features are read on this thread; on the CPU each batch runs whole on one torch thread
+    # (`spread_items`), 1.3x faster than its ops split over the threads, the same matches
+    batches = ((pairs[s:s + bs], [cache.get(a, 0) for a, _ in pairs[s:s + bs]],
+                [cache.get(b, ref_index) for _, b in pairs[s:s + bs]])
+               for s in range(0, len(pairs), bs))
     with tqdm(total=len(pairs), desc="mnn", smoothing=0.1) as bar:
-        for s in range(0, len(pairs), bs):
-            batch = pairs[s:s + bs]
-            f0 = [cache.get(a, 0) for a, _ in batch]
-            f1 = [cache.get(b, ref_index) for _, b in batch]
-            d0, m0 = _pad([f["descriptors"] for f in f0])
-            d1, m1 = _pad([f["descriptors"] for f in f1])
-            matches0, scores0 = mutual_nn(d0.to(device), d1.to(device), m0.to(device),
-                                          m1.to(device),
-                                          model_conf.get("ratio_threshold"),
-                                          model_conf.get("min_similarity"))
-            matches0, scores0 = matches0.cpu().numpy(), scores0.cpu().numpy()
-            for i, (a, b) in enumerate(batch):
-                n = len(f0[i]["keypoints"])
-                yield a, b, matches0[i, :n], scores0[i, :n]
-            bar.update(len(batch))
+        for matched in spread_items(match_batch, batches, device):
+            yield from matched
+            bar.update(len(matched))
+
+
+def _stored(matches0: np.ndarray, scores0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A pair's matches as a matches file stores them: int16 matches0, float16 scores0."""
+    return matches0.astype(np.int16), scores0.astype(np.float16)
+
+
+def match_pairs(conf: str | dict, pairs: Sequence[tuple[str, str]], features: Path,
+                device: str | torch.device | None = None
+                ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """What `main` would write for `pairs` with a conf of ours, held in memory instead:
+    (matches0, scores0) by pair key, stored types, the same batches. For matches read once
+    right away (the mnn labels: writing and reading back their file costs about what matching
+    them does); one process, nothing resumable."""
+    conf, theirs = resolve(conf)
+    if theirs:
+        raise UserError(f"hloc's matcher conf {conf.get('output')} writes a matches file: "
+                        "use matching.main.")
+    features = Path(features)
+    check_names(pairs, features, features)
+    todo = sorted(unique_pairs(pairs), key=batch_order(conf["model"], pairs, features, features))
+    logger.info("Matching %d pairs with %s (gcsa_hloc's conf) in memory.", len(todo),
+                conf["model"]["name"])
+    with FeatureCache([features]) as cache:
+        return {names_to_pair(a, b): _stored(m0, s0) for a, b, m0, s0 in
+                _iter_matches(conf, todo, cache, 0, resolve_device(device))}
 
 
 def main(
@@ -310,7 +371,9 @@ def main(
         raise UserError(f"The pairs file {pairs} holds no pair: nothing to match.")
     check_names(all_pairs, features, features_ref)
     model = conf["model"]
-    with h5_share(d, matches, REQUIRED, lambda done: sorted(pending_pairs(all_pairs, done)),
+    order = batch_order(model, all_pairs, features, features_ref)
+    with h5_share(d, matches, REQUIRED,
+                  lambda done: sorted(pending_pairs(all_pairs, done), key=order),
                   overwrite=overwrite, chunk=batch_size(model)) as (output, share):
         if not share.pending:
             logger.info("All %d pairs already in %s.", len(all_pairs), matches)
@@ -321,8 +384,7 @@ def main(
         with FeatureCache(paths) as cache:
             for a, b, m0, s0 in _iter_matches(conf, share.items, cache, len(paths) - 1,
                                               d.device):
-                output.add(names_to_pair(a, b), {"matches0": m0.astype(np.int16),
-                                                 "matching_scores0": s0.astype(np.float16)})
+                output.add(names_to_pair(a, b), dict(zip(REQUIRED, _stored(m0, s0))))
     logger.info("Finished matching into %s.", matches)
     return matches
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import os
 import threading
+import time
 from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Callable, Iterable, Iterator, Sequence, TypeVar
@@ -19,6 +20,8 @@ _scope = threading.local()  # .threads: the torch thread count outside the outer
 _pools: dict[int, ThreadPoolExecutor] = {}
 _pools_lock = threading.Lock()
 _POOL_PREFIX = "gcsa-chunks"  # the names of the pools' threads
+_network = [0.0]  # seconds of network arithmetic so far (`network_time`)
+_network_lock = threading.Lock()
 
 
 @contextlib.contextmanager
@@ -122,6 +125,36 @@ def spread_batch(fn: Callable[[slice], Tensor], size: int, device: torch.device,
         return torch.cat(spread(fn, [slice(b, b + step) for b in range(0, size, step)]))
 
 
+@contextlib.contextmanager
+def network_time() -> Iterator[None]:
+    """Count the block's wall time as network arithmetic (an ALIKED or LightGlue forward): what
+    the run's own network floor adds up (`network_seconds`). In an item of `spread_items`,
+    1 / threads of it: the threads compute side by side."""
+    start = time.perf_counter()
+    try:
+        yield
+    finally:
+        elapsed = (time.perf_counter() - start) * getattr(_scope, "share", 1.0)
+        with _network_lock:
+            _network[0] += elapsed
+
+
+def network_seconds() -> float:
+    """Seconds of network arithmetic (`network_time`) in this process so far."""
+    return _network[0]
+
+
+def _shared(fn: Callable[[T], R], share: float) -> Callable[[T], R]:
+    """fn, with its `network_time` counted at `share` on the thread that runs it."""
+    def run(item: T) -> R:
+        _scope.share = share
+        try:
+            return fn(item)
+        finally:
+            _scope.share = 1.0
+    return run
+
+
 def spread_items(fn: Callable[[T], R], items: Iterable[T], device: torch.device | str,
                  ahead: int = 2) -> Iterator[R]:
     """fn(item) for each item, in order, as the items come: on the CPU each item runs whole on
@@ -138,6 +171,7 @@ def spread_items(fn: Callable[[T], R], items: Iterable[T], device: torch.device 
         return
     with single_threaded():
         running: deque = deque()
+        fn = _shared(fn, 1 / workers)
         try:
             for item in items:
                 running.append(_pool(workers).submit(fn, item))

@@ -25,6 +25,7 @@ with the paper's `lamar` conf; on the CPU with the ~100x faster `mnn` and the `c
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -65,6 +66,7 @@ from gcsa_hloc.labels import load_labels
 from gcsa_hloc.model import read_checkpoint
 from gcsa_hloc.rerank import LEARNED, RERANKERS
 from gcsa_hloc.steps import Step, Steps, stable_hash
+from gcsa_hloc.threads import network_seconds
 
 if TYPE_CHECKING:  # importing pycolmap before numpy breaks Pillow's PNG writer (a zlib clash)
     import pycolmap
@@ -73,24 +75,44 @@ SELECT_FRACTION = 0.15  # map training queries held out for model selection
 CLUSTERING = ("off", "inliers", "rank")  # --covisibility_clustering
 
 
+def seconds_since_start() -> float | None:
+    """Wall seconds since this process started (interpreter and imports: torch alone takes
+    seconds), from Linux's /proc; None elsewhere."""
+    try:
+        fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
+        started = int(fields[19]) / os.sysconf("SC_CLK_TCK")  # starttime, in ticks since boot
+        return max(0.0, time.clock_gettime(time.CLOCK_BOOTTIME) - started)
+    except (OSError, IndexError, ValueError, AttributeError):
+        return None
+
+
 class Timer:
     """Wall time per pipeline step, printed as a summary at the end."""
 
-    def __init__(self) -> None:
-        self.times: dict[str, float] = {}
+    def __init__(self, started: float | None = None) -> None:
+        """`started`: the seconds before the job, where it is the process (`main()`)."""
+        self.times: dict[str, float] = {} if started is None else {"process start": started}
+        self.network: dict[str, float] = {}  # of which network arithmetic (ALIKED, LightGlue)
 
     @contextmanager
     def __call__(self, name: str) -> Iterator[None]:
-        start = time.perf_counter()
+        start, network = time.perf_counter(), network_seconds()
         try:
             yield
         finally:
             self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - start
+            if network_seconds() > network:
+                self.network[name] = self.network.get(name, 0.0) + network_seconds() - network
 
     def summary(self) -> str:
-        total = sum(self.times.values())
-        rows = [f"  {k:<28}{v:8.1f} s" for k, v in self.times.items()]
-        return "\n".join(["Time per step:", *rows, f"  {'total':<28}{total:8.1f} s"])
+        total, network = sum(self.times.values()), sum(self.network.values())
+        rows = [f"  {k:<28}{v:8.1f} s" + (f"  ({self.network[k]:.1f} s network arithmetic)"
+                                          if k in self.network else "")
+                for k, v in self.times.items()]
+        rest = (f"  everything but the networks' arithmetic: {total - network:.1f} s = "
+                f"{(total - network) / network:.2f}x their {network:.1f} s" if network else None)
+        return "\n".join(["Time per step:", *rows, f"  {'total':<28}{total:8.1f} s",
+                          *([rest] if rest else [])])
 
 
 def device_of(session_id: str) -> str:
@@ -333,7 +355,7 @@ def build_map(run: Run, feats: Step, glob: Step, side: Step) -> tuple[Step, Step
 
 
 def write_labels(scene: Path, global_descriptors: Path, features: Path, output: Path, *,
-                 mode: str, matcher: str, matches: Path, num_candidates: int,
+                 mode: str, matcher: str, matches: Path | None, num_candidates: int,
                  max_queries: int | None, select_fraction: float | None, seed: int,
                  tau2: float, min_score: float, map_session: str, query_sessions: Sequence[str],
                  device: str | None) -> None:
@@ -359,18 +381,22 @@ def label(run: Run, feats: Step, glob: Step, mode: str) -> Step:
             "max_queries": None if val else args.max_train_queries,
             "select_fraction": None if val else SELECT_FRACTION,
             "tau2": ground_truth.TAU2, "min_score": ground_truth.MIN_SCORE}
-    label_matches = run.steps.step("matches", args.label_matcher,
-                                   matching.confs.get(args.label_matcher, args.label_matcher),
-                                   features=feats, device=run.device)
+    # mnn matches stay in memory (`ground_truth.held_in_memory`; under torchrun they pass
+    # through a file in the labels' folder); LightGlue's are a matches step of their own
+    label_matches = None if ground_truth.held_in_memory(args.label_matcher, None, 1) else (
+        run.steps.step("matches", args.label_matcher,
+                       matching.confs.get(args.label_matcher, args.label_matcher),
+                       features=feats, device=run.device))
     sessions = [args.map_session, *(run.evaluated if val else [])]
     return run.steps.run(
         "labels", f"{mode}-{args.label_matcher}", write_labels, conf, conf_as=None,
-        what=f"labels ({mode})", also_writes=[label_matches], sharded=True,
-        inputs={"features": feats, "descriptors": glob, "matches": label_matches,
-                "device": run.device, **run.sessions(sessions)},
+        what=f"labels ({mode})", also_writes=[label_matches] if label_matches else [],
+        sharded=True, inputs={"features": feats, "descriptors": glob, "matches": label_matches,
+                              "device": run.device, **run.sessions(sessions)},
         outputs={"output": "labels.npz"},
         given={"scene": run.scene, "global_descriptors": glob / "global-feats.h5",
-               "features": feats / "features.h5", "matches": label_matches / "matches.h5",
+               "features": feats / "features.h5",
+               "matches": label_matches / "matches.h5" if label_matches else None,
                "map_session": args.map_session, "query_sessions": run.evaluated,
                "device": args.device})
 
@@ -545,10 +571,10 @@ def evaluate(run: Run, rankings: dict[str, Step], localized: dict[tuple[str, int
     return results, errors
 
 
-def start(args: argparse.Namespace) -> Run:
+def start(args: argparse.Namespace, started: float | None = None) -> Run:
     """Join the torchrun group if there is one, read the scene (rank 0 generates it) and check
     every name and session before the first step runs."""
-    timer = Timer()
+    timer = Timer(started)
     d = init_distributed(args.device)
     with timer("scene"):
         scene = on_first_rank(d, lambda: prepare_scene(args))
@@ -606,18 +632,20 @@ def main(argv: Sequence[str] | None = None) -> dict:
     Bad input (a flag, not a LaMAR scene, a malformed file, a checkpoint for other
     descriptors, ...) is checked as early as it can be and ends in one `error:` line and exit 1
     (see gcsa_hloc.errors); Ctrl-C ends in one line, and a re-run resumes."""
+    started = seconds_since_start() if argv is None else None  # the program: count its start
     args = parse_args(argv)
     args.label_matcher, args.train_conf = device_defaults(
         resolve_device(args.device), args.label_matcher, args.train_conf, args.matcher)
     check_args(args)
-    return run(args)
+    return run(args, started)
 
 
-def run(args: argparse.Namespace) -> dict:
-    """The pipeline steps for parsed arguments (see the module docstring)."""
+def run(args: argparse.Namespace, started: float | None = None) -> dict:
+    """The pipeline steps for parsed arguments (see the module docstring); `started`: the
+    seconds the process took to get here, counted as its first step."""
     rerankers = resolve_rerankers(args.reranker)
     triangulation.quiet_colmap()
-    r = start(args)
+    r = start(args, started)
     local, glob_conf = local_conf(args), global_features.confs.get(args.global_features,
                                                                    args.global_features)
     feats = extract_features(r, local)
@@ -680,7 +708,7 @@ def write_report(r: Run, rankings: dict[str, Step], localized: dict[tuple[str, i
     print(report.localization_table(results, POSE_THRESHOLDS))
     print(r.timer.summary())
     report.write_json(json_path.with_name(f"{json_path.stem}-timings.json"),
-                      {"seconds": r.timer.times})
+                      {"seconds": r.timer.times, "network_seconds": r.timer.network})
     logger.info("Results in %s.", json_path)
     return results
 

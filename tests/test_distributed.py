@@ -162,8 +162,12 @@ def runs(scene_inputs, tmp_path_factory):
 def test_sharded_outputs_equal_one_process(runs):
     root, one, two = runs
     assert one == two and one["features"] == 6 and one["mnn"] == 45 and one["lightglue"] == 3
-    for name in ("feats.h5", "mnn.h5", "lg.h5", "labels-matches-mnn.h5"):
+    for name in ("feats.h5", "mnn.h5", "lg.h5"):
         assert_same_h5(root / "one" / name, root / "two" / name)
+    # the ranks' shares of the mnn labels pass through a matches file; one process keeps them
+    # in memory
+    assert (root / "two" / "labels-matches-mnn.h5").is_file()
+    assert not (root / "one" / "labels-matches-mnn.h5").exists()
     with np.load(root / "one" / "labels.npz") as a, np.load(root / "two" / "labels.npz") as b:
         assert sorted(a.files) == sorted(b.files)
         for key in a.files:
@@ -254,4 +258,6 @@ def test_main_job_under_torchrun_writes_one_process_results(good, tmp_path):
         assert ranks == {0, 1}, shared
     assert sum(" INFO] Wrote " in line and line.endswith(".pt.") for line in log) == 2  # gcsa, csa
     assert proc.stdout.count("Time per step:") == 1
+    timings = out / "results" / good.scene.name / "results-timings.json"
+    assert json.loads(timings.read_text())["seconds"]["process start"] > 0  # the program's start
     no_parts(out)

@@ -232,3 +232,25 @@ def test_place_block_holds_out_a_contiguous_place_with_a_gap():
     gap = np.minimum(np.abs(x[kept, None] - x[None, held]).min(1), 1e9)
     assert gap.min() > 0.5  # the dropped images stand between the place and the rest
     assert not np.array_equal(place_block(centres, 0.15, 0.05, seed=4)[0], held)
+
+
+def test_mnn_labels_held_in_memory_equal_labels_through_a_matches_file(
+        labelled, tiny_scene, tmp_path_factory, tmp_path):
+    """The mnn labels keep their matches in memory (no file beside them); labelling through
+    a matches file gives the same arrays and texts and leaves the file."""
+    cap, _, train, _ = labelled
+    assert not ground_truth.default_matches(train, "mnn").exists()
+    names = [r.name for r in cap.session("map").images()] + [
+        r.name for s in ground_truth.VAL_SESSIONS for r in cap.session(s).query_images()]
+    feats = shared_features(tmp_path_factory, tiny_scene, names)  # the fixture's, extracted
+    again = ground_truth.main(tiny_scene, train.parent / "global-feats-handmade.h5", feats,
+                              tmp_path / "train.npz", mode="train", num_candidates=8,
+                              max_queries=16, matcher="mnn", matches=tmp_path / "m.h5")
+    assert (tmp_path / "m.h5").is_file()
+    with np.load(train) as a, np.load(again) as b:
+        assert sorted(a.files) == sorted(b.files)
+        for key in a.files:
+            np.testing.assert_array_equal(a[key], b[key])
+    for suffix in ("-pairs.txt", "-scores.txt"):
+        assert (Path(str(train)[:-4] + suffix).read_text()
+                == Path(str(again)[:-4] + suffix).read_text())

@@ -8,7 +8,8 @@ import pytest
 from gcsa_hloc import ground_truth, matching, synthetic
 from gcsa_hloc.capture import Capture
 from gcsa_hloc.errors import FormatError
-from gcsa_hloc.io import names_to_pair, read_keypoints, read_matches, write_pairs
+from gcsa_hloc.io import (names_to_pair, read_keypoints, read_matches, read_matches_flat,
+                          write_pairs)
 
 from helpers import hide_hloc, shared_features  # noqa: E402
 
@@ -236,3 +237,61 @@ def test_killed_matching_resumes_without_recomputing_finished_pairs(tmp_path, mo
     for a, b in pairs:
         for x, y in zip(read_matches(matches, a, b), read_matches(fresh, a, b)):
             np.testing.assert_array_equal(x, y)
+
+
+@pytest.fixture
+def many_sizes(tmp_path):
+    """12 images of 5 to 60 keypoints (random descriptors) and all 66 pairs among them."""
+    rng = np.random.default_rng(2)
+    names = [f"db/{i:02d}.jpg" for i in range(12)]
+    sizes = rng.integers(5, 61, len(names))
+    feats = write_features(tmp_path / "feats.h5", {
+        n: {"keypoints": rng.uniform(0, [319, 239], (k, 2)),
+            "descriptors": rng.normal(size=(k, 16))} for n, k in zip(names, sizes)})
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+    write_pairs(tmp_path / "pairs.txt", pairs)
+    return feats, pairs, dict(zip(names, sizes))
+
+
+def test_mnn_batches_by_size_on_threads_match_each_pair_alone(many_sizes, tmp_path):
+    """Batches of 8 pairs of similar sizes, one per thread, give the matches of every pair
+    matched alone; the pending pairs are ordered by the keypoint counts of both images."""
+    import torch
+
+    feats, pairs, sizes = many_sizes
+    model = {**matching.confs["mnn"]["model"], "batch_size": 8}
+    order = sorted(pairs, key=matching.batch_order(model, pairs, feats, feats))
+    counts = [(sizes[a], sizes[b]) for a, b in order]
+    assert counts == sorted(counts)
+    outs = {}
+    for bs, threads in ((1, 1), (8, 2)):
+        conf = {"output": "m", "model": {**model, "batch_size": bs}}
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            outs[bs] = matching.main(conf, tmp_path / "pairs.txt", feats,
+                                     matches=tmp_path / f"{bs}.h5")
+        finally:
+            torch.set_num_threads(before)
+    for a, b in pairs:
+        for x, y in zip(read_matches(outs[1], a, b), read_matches(outs[8], a, b)):
+            np.testing.assert_array_equal(x, y)
+
+
+def test_mnn_in_memory_holds_what_the_matches_file_holds(many_sizes, tmp_path):
+    feats, pairs, _ = many_sizes
+    held = matching.match_pairs("mnn", [*pairs, pairs[0][::-1]], feats)
+    out = matching.main("mnn", tmp_path / "pairs.txt", feats, matches=tmp_path / "m.h5")
+    assert len(held) == len(pairs)  # each unordered pair once, as in the file
+    with h5py.File(out, "r") as fd:
+        for a, b in pairs:
+            m0, s0 = held[names_to_pair(a, b)]
+            group = fd[names_to_pair(a, b)]
+            assert m0.dtype == np.int16 and s0.dtype == np.float16
+            np.testing.assert_array_equal(m0, group["matches0"][()])
+            np.testing.assert_array_equal(s0, group["matching_scores0"][()])
+    flipped = pairs[:3] + [(b, a) for a, b in pairs[3:]]
+    for x, y in zip(read_matches_flat(held, flipped), read_matches_flat(out, flipped)):
+        np.testing.assert_array_equal(x, y)
+    with pytest.raises(KeyError, match="held in memory"):
+        read_matches_flat(held, [("db/00.jpg", "db/99.jpg")])

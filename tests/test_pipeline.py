@@ -36,14 +36,18 @@ def report_dir(out, scene):
 
 
 def test_step_times_are_written_beside_the_results(run):
-    """results-timings.json holds the wall seconds of every step that ran, as printed."""
+    """results-timings.json holds the wall seconds of every step that ran, as printed, and
+    the seconds of network arithmetic in the steps that ran ALIKED or LightGlue, within them."""
     scene, out, _ = run
-    timings = report_dir(out, scene) / "results-timings.json"
-    seconds = json.loads(timings.read_text())["seconds"]
+    timings = json.loads((report_dir(out, scene) / "results-timings.json").read_text())
+    seconds, network = timings["seconds"], timings["network_seconds"]
     for step in ("scene", "local features", "map matching", "labels (train)", "training (gcsa)",
                  "re-ranking (gcsa)", "query matching", "localization", "pictures"):
         assert seconds[step] > 0, step
     assert seconds["training (csa)"] > 0  # every re-ranker's own steps
+    assert set(network) == {"local features", "map matching", "query matching"}
+    for step, value in network.items():
+        assert 0 < value <= seconds[step], step
 
 
 def test_json_schema(run):
@@ -329,8 +333,9 @@ def test_concurrent_runs_into_one_outputs_lose_no_item(tiny_scene, tmp_path):
     for proc in procs:
         _, err = proc.communicate(timeout=900)
         assert proc.returncode == 0, err[-3000:]
-    pairs = [p for f in out.glob("pairs/*/pairs*.txt") for p in read_pairs(f)]
-    assert len(list(out.glob("pairs/query-*"))) == 2
+    matched = [*out.glob("pairs/map-*/pairs.txt"), *out.glob("pairs/query-*/pairs-top1.txt")]
+    pairs = [p for f in matched for p in read_pairs(f)]  # what each run matched (--num_loc 1)
+    assert len(list(out.glob("pairs/query-*"))) == 2 and len(matched) == 3
     [matches] = out.glob("matches/mnn-*/matches.h5")
     with h5py.File(matches, "r") as fd:
         for a, b in pairs:

@@ -9,8 +9,8 @@ import torch
 
 from gcsa_hloc.affinity import heading_affinity, positional_db, radio_affinity
 from gcsa_hloc.geometry import fov_may_overlap, fov_overlap_views, sector_overlap
-from gcsa_hloc.threads import (available_threads, single_threaded, spread, spread_batch,
-                               spread_items)
+from gcsa_hloc.threads import (available_threads, network_seconds, network_time, single_threaded,
+                               spread, spread_batch, spread_items)
 
 
 def with_threads(n: int):
@@ -243,3 +243,26 @@ def test_programs_turn_torch_huge_pages_on_before_torch_loads(start, expected, p
     err = subprocess.run([sys.executable, *start], env=env, capture_output=True, text=True,
                          check=True, cwd=Path(__file__).parents[1]).stderr
     assert f"THP at torch import: {preset or expected}" in err, err
+
+
+def test_network_time_counts_an_item_at_its_share_of_the_threads():
+    """`network_time` inside items spread over 2 threads adds half of each block's wall time
+    (the threads compute side by side): at least half the blocks' durations, and no more than
+    the spread's wall time, which their sum (2/3 of each thread's busy time) would exceed.
+    On this thread, all of it."""
+    import time
+
+    def work(i):
+        with network_time():
+            time.sleep(0.02)
+        time.sleep(0.01)  # outside the block: not counted
+        return i
+
+    with with_threads(2):
+        before, start = network_seconds(), time.perf_counter()
+        assert list(spread_items(work, range(8), "cpu")) == list(range(8))
+        wall, counted = time.perf_counter() - start, network_seconds() - before
+    assert 8 * 0.02 / 2 <= counted <= wall  # the sum over the threads would exceed the wall
+    before = network_seconds()
+    work(0)
+    assert network_seconds() - before >= 0.02

@@ -1,19 +1,20 @@
-"""The least time the first command's two network steps can take on this machine at today's
-confs: ALIKED on every image and LightGlue on every matched pair (map pairs and query pairs
-sampled apart: they cost differently), at their measured cost per item run one item per thread
-(as features.py and matching.py run them); and the run's own steps against it: the ratio of
-its total to that floor, and of everything else (scene, labels, training, I/O, localization,
-pictures, the networks' per-item overhead) to the floor. And why the networks cost what they
-cost: LightGlue's share of time in matrix products, and the rate of a product of LightGlue's
-shape against a large one (how near this CPU's arithmetic peak it already runs).
+"""The first command's cold run against the floor of its own network steps: ALIKED on every
+image and LightGlue on every matched pair. The floor is what the run itself measured inside
+those networks (`results-timings.json`'s `network_seconds`: each forward's wall time, an item
+run one per thread counted at 1 / threads), so floor and run share the machine's state; the
+ratio of the run's steps to it, and of everything else (scene, labels, training, I/O,
+localization, pictures, the networks' per-item overhead) to it. `--sample` also times the
+networks apart on a sample of the run's images and of its map and top-10 query pairs (the
+sampled floor moves by ~20 % with this VM's state), and says why LightGlue costs what it costs:
+its share of time in matrix products, and the rate of a product of its shape against a large
+one (how near this CPU's arithmetic peak it already runs).
 
-    python -m benchmarks.dev.compute_floor --outputs outputs [--scene_dir DIR] [--num_images 48]
-        [--num_pairs 80]
+    python -m benchmarks.dev.compute_floor --outputs outputs [--sample] [--scene_dir DIR]
+        [--num_images 48] [--num_pairs 80]
 
-`--outputs` is the folder of a finished cold `pipelines.lamar_localize` run: its image and
-LightGlue pair counts are read from its features, pairs and matches files, its step times from
-its `results-timings.json`, and a sample of its images and of its map and top-10 query pairs
-is timed (nothing is written). Run on an otherwise idle machine.
+`--outputs` is the folder of a finished cold `pipelines.lamar_localize` run (its step times
+from its `results-timings.json`; with `--sample`, its image and LightGlue pair counts from its
+features, pairs and matches files). Nothing is written. Run on an otherwise idle machine.
 """
 from __future__ import annotations
 
@@ -87,7 +88,32 @@ def run_counts(outputs: Path) -> tuple[int, int, int]:
     return len(list_h5_names(features)), len(map_pairs), n_pairs - len(map_pairs)
 
 
-def main(outputs: Path, num_images: int, num_pairs: int, scene_dir: Path | None = None) -> None:
+def run_ratio(outputs: Path) -> None:
+    """Print the run's steps against the network arithmetic it measured itself."""
+    [timings] = sorted(outputs.glob("results/*/results-timings.json")) or [None]
+    if timings is None:
+        raise SystemExit(f"error: no results/*/results-timings.json in {outputs}")
+    recorded = json.loads(timings.read_text())
+    seconds, network = recorded["seconds"], recorded.get("network_seconds", {})
+    floor, total = sum(network.values()), sum(seconds.values())
+    if not floor:
+        raise SystemExit(f"error: {timings} records no network seconds (an older run)")
+    rest = total - floor
+    print(f"The run's steps ({timings}): {total:.1f} s = {total / floor:.2f}x its own network "
+          f"arithmetic ({floor:.1f} s; goal {GOAL}x); everything else {rest:.1f} s = "
+          f"{rest / floor:.2f}x (goal {GOAL - 1:.1f}x, {(GOAL - 1) * floor:.1f} s):")
+    for step in NETWORK_STEPS:
+        print(f"  {step:<22} {seconds.get(step, 0.0):6.1f} s, of which network "
+              f"{network.get(step, 0.0):6.1f} s, per-item overhead "
+              f"{seconds.get(step, 0.0) - network.get(step, 0.0):5.1f} s")
+    for step, value in sorted(seconds.items(), key=lambda kv: -kv[1]):
+        if step not in NETWORK_STEPS:
+            print(f"  {step:<22} {value:6.1f} s")
+
+
+def sampled_floor(outputs: Path, num_images: int, num_pairs: int,
+                  scene_dir: Path | None = None) -> None:
+    """Time the networks apart on samples of the run's items, and their arithmetic rate."""
     n_images, n_map, n_query = run_counts(outputs)
     conf, extractor, images, matcher, map_inputs = run_inputs(
         outputs, num_images, num_pairs, pair_files=[MAP_PAIRS], scene_dir=scene_dir)
@@ -106,28 +132,13 @@ def main(outputs: Path, num_images: int, num_pairs: int, scene_dir: Path | None 
                 "query matching": seconds_per_item(match, query_inputs)}
     counts = {"local features": n_images, "map matching": n_map, "query matching": n_query}
     floor = {k: counts[k] * per_item[k] for k in counts}
-    total_floor = sum(floor.values())
-    print(f"{outputs}: {n_images} images, {n_map} + {n_query} LightGlue map + query pairs; "
+    print(f"Sampled apart: {n_images} images, {n_map} + {n_query} LightGlue map + query pairs; "
           f"{threads} torch threads, one item per thread, best of 2 rounds over {len(images)} "
           f"images / {len(map_inputs)} + {len(query_inputs)} pairs")
     for step, net in NETWORK_STEPS.items():
         print(f"  {net:<20} {per_item[step]:.4f} s per item x {counts[step]:5d} -> "
               f"{floor[step]:6.1f} s")
-    print(f"  floor: both networks {total_floor:6.1f} s")
-    timings = sorted(outputs.glob("results/*/results-timings.json"))
-    if len(timings) == 1:
-        seconds = json.loads(timings[0].read_text())["seconds"]
-        total = sum(seconds.values())
-        rest = {k: v for k, v in seconds.items() if k not in NETWORK_STEPS}
-        overhead = {k: seconds.get(k, 0.0) - floor[k] for k in NETWORK_STEPS}
-        print(f"The run's steps ({timings[0]}): {total:.1f} s = {total / total_floor:.2f}x the "
-              f"floor (goal {GOAL}x); all but the networks' arithmetic "
-              f"{total - total_floor:.1f} s = {(total - total_floor) / total_floor:.2f}x the floor "
-              f"(goal {GOAL - 1:.1f}x, {(GOAL - 1) * total_floor:.1f} s):")
-        for k, v in overhead.items():
-            print(f"  {k:<22} {seconds.get(k, 0.0):6.1f} s, {v:+6.1f} s over its floor")
-        for k, v in sorted(rest.items(), key=lambda kv: -kv[1]):
-            print(f"  {k:<22} {v:6.1f} s")
+    print(f"  sampled floor: both networks {sum(floor.values()):6.1f} s")
     torch.set_num_threads(1)
     share = product_share(match, map_inputs[:20])
     dim = matcher.model.conf.descriptor_dim
@@ -141,6 +152,8 @@ def main(outputs: Path, num_images: int, num_pairs: int, scene_dir: Path | None 
 if __name__ == "__main__":
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--outputs", type=Path, default=Path("outputs"))
+    parser.add_argument("--sample", action="store_true",
+                        help="also time the networks apart on a sample of the run's items")
     parser.add_argument("--scene_dir", type=Path,
                         help="the run's --scene_dir, where it did not generate its scene")
     parser.add_argument("--num_images", type=int, default=48)
@@ -148,4 +161,6 @@ if __name__ == "__main__":
     args = parser.parse_args()
     if min(args.num_images, args.num_pairs) < 2:
         parser.error("--num_images and --num_pairs must be >= 2")
-    main(args.outputs, args.num_images, args.num_pairs, args.scene_dir)
+    run_ratio(args.outputs)
+    if args.sample:
+        sampled_floor(args.outputs, args.num_images, args.num_pairs, args.scene_dir)

@@ -14,14 +14,15 @@ from .files import (LOCK_SUFFIX, TMP_SUFFIX, atomic_path, atomic_paths, clean_te
                     ensure_space, locked, read_npz, temporary_path, text_lines)
 from .h5 import (H5Appender, check_h5_output, h5_items, image_group, list_h5_names, opened_h5,
                  output_path, write_h5)
-from .matches import find_pair, names_to_pair, names_to_pair_old, read_matches, read_matches_flat
+from .matches import (Held, find_pair, names_to_pair, names_to_pair_old, read_matches,
+                      read_matches_flat)
 from .pairs import (pairs_to_retrieval, read_image_list, read_pairs, unique_pairs, write_pairs,
                     write_top_pairs)
 from .results import read_results, write_results
 
 __all__ = [
-    "H5Appender", "LOCK_SUFFIX", "TMP_SUFFIX", "atomic_path", "atomic_paths", "check_features",
-    "check_h5_output", "check_keypoints", "clean_temporaries", "ensure_space", "find_pair",
+    "H5Appender", "Held", "LOCK_SUFFIX", "TMP_SUFFIX", "atomic_path", "atomic_paths",
+    "check_features", "check_h5_output", "check_keypoints", "clean_temporaries", "ensure_space", "find_pair",
     "h5_items", "image_group", "keypoint_counts", "list_h5_names", "locked", "names_to_pair",
     "names_to_pair_old", "opened_h5", "output_path", "pairs_to_retrieval", "read_features",
     "read_global_descriptors", "read_image_list", "read_keypoints", "read_matches",

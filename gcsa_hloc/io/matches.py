@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import itertools
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Mapping, Sequence
 
 import h5py
 import numpy as np
@@ -94,25 +94,48 @@ def _read_pair_fast(fd: h5py.File, name0: str, name1: str
     return None
 
 
-def read_matches_flat(matches: Path, pairs: Sequence[tuple[str, str]], min_score: float | None
-                      = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+Held = Mapping[str, tuple[np.ndarray, np.ndarray]]  # matches in memory: key -> (matches0, scores0)
+
+
+def _held_pair(held: Held, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
+    """`read_matches` of a pair from matches held in memory (either orientation)."""
+    for key, reverse in itertools.islice(_pair_keys(name0, name1), 2):
+        if key in held:
+            return _as_matches(*held[key], reverse)
+    raise UnknownNameError(f"Pair ({name0}, {name1}) is not among the matches held in memory.")
+
+
+def read_matches_flat(matches: Path | Held, pairs: Sequence[tuple[str, str]],
+                      min_score: float | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """All matches of `pairs` concatenated: pair index (T,), idx0 (T,), idx1 (T,), scores (T,).
 
-    Orientation follows each pair as given (reversed keys are flipped, as hloc's get_matches).
-    Reads every pair from one open file; UnknownNameError (a KeyError) naming a pair that is
-    missing.
+    `matches`: a matches file (read through one open handle), or matches held in memory as a
+    file would hold them, (matches0, scores0) by hloc's pair key (`matching.match_pairs`).
+    Orientation follows each pair as given (reversed keys are flipped, as hloc's get_matches);
+    UnknownNameError (a KeyError) naming a pair that is missing.
     """
-    owner, idx0, idx1, scores = [], [], [], []
-    with opened_h5(matches) as fd:
-        for i, (a, b) in enumerate(pairs):
-            m, s = _read_pair_fast(fd, a, b) or read_matches(fd, a, b)
-            if min_score is not None:
-                m, s = m[s >= min_score], s[s >= min_score]
-            owner.append(np.full(len(m), i, np.int64))
-            idx0.append(m[:, 0])
-            idx1.append(m[:, 1])
-            scores.append(s.astype(np.float32))
     if not pairs:
         empty = np.zeros(0, np.int64)
         return empty, empty, empty, np.zeros(0, np.float32)
+    if isinstance(matches, Mapping):
+        return _concatenated(pairs, lambda a, b: _held_pair(matches, a, b), min_score)
+    with opened_h5(matches) as fd:
+        return _concatenated(
+            pairs, lambda a, b: _read_pair_fast(fd, a, b) or read_matches(fd, a, b), min_score)
+
+
+def _concatenated(pairs: Sequence[tuple[str, str]],
+                  read: Callable[[str, str], tuple[np.ndarray, np.ndarray]],
+                  min_score: float | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`read_matches_flat` of the pairs, each read by `read(name0, name1)` -> (K, 2), (K,)."""
+    owner, idx0, idx1, scores = [], [], [], []
+    for i, (a, b) in enumerate(pairs):
+        m, s = read(a, b)
+        if min_score is not None:
+            m, s = m[s >= min_score], s[s >= min_score]
+        owner.append(np.full(len(m), i, np.int64))
+        idx0.append(m[:, 0])
+        idx1.append(m[:, 1])
+        scores.append(s.astype(np.float32))
     return tuple(np.concatenate(x) for x in (owner, idx0, idx1, scores))
