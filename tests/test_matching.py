@@ -226,7 +226,9 @@ def test_killed_matching_resumes_without_recomputing_finished_pairs(tmp_path, mo
                            str(matches), "10"])
     assert proc.returncode != 0  # killed after 10 batches of 4 pairs, 40 matched
     done = len(matching.list_h5_names(matches))
-    assert 32 <= done <= 40  # the finished batches of 8 writes are kept
+    # the finished batches of 8 writes are kept; on 2 threads up to 4 batches of 4 pairs are
+    # matched ahead of the writes (`spread_items`), so at least 7 of the 10 were handed over
+    assert 24 <= done <= 40 and done % 8 == 0
     computed = []
     mnn = matching.mutual_nn
     monkeypatch.setattr(matching, "mutual_nn", lambda d0, *a: computed.append(len(d0)) or mnn(d0, *a))
