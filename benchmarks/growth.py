@@ -35,7 +35,7 @@ SCENES = {
 RERANKERS = ("none", "gcsa")
 # step (as the main job's timer names it): what one item of its work is
 UNITS = {
-    "scene": "image", "read capture": "image", "local features": "image",
+    "process start": "run", "scene": "image", "read capture": "image", "local features": "image",
     "global descriptors": "image", "side information": "image", "map pairs": "map image",
     "map matching": "map pair", "triangulation": "map pair", "labels (val)": "labelled pair",
     "labels (train)": "labelled pair", "training (gcsa)": "training query",

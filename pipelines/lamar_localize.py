@@ -101,8 +101,9 @@ class Timer:
             yield
         finally:
             self.times[name] = self.times.get(name, 0.0) + time.perf_counter() - start
-            if network_seconds() > network:
-                self.network[name] = self.network.get(name, 0.0) + network_seconds() - network
+            network = network_seconds() - network
+            if network > 0:
+                self.network[name] = self.network.get(name, 0.0) + network
 
     def summary(self) -> str:
         total, network = sum(self.times.values()), sum(self.network.values())

@@ -90,9 +90,7 @@ def run_counts(outputs: Path) -> tuple[int, int, int]:
 
 def run_ratio(outputs: Path) -> None:
     """Print the run's steps against the network arithmetic it measured itself."""
-    [timings] = sorted(outputs.glob("results/*/results-timings.json")) or [None]
-    if timings is None:
-        raise SystemExit(f"error: no results/*/results-timings.json in {outputs}")
+    timings = one(outputs, "results/*/results-timings.json")
     recorded = json.loads(timings.read_text())
     seconds, network = recorded["seconds"], recorded.get("network_seconds", {})
     floor, total = sum(network.values()), sum(seconds.values())

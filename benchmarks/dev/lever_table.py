@@ -18,6 +18,7 @@ from typing import Sequence
 import numpy as np
 
 from gcsa_hloc import report
+from gcsa_hloc.errors import UserError, command
 from gcsa_hloc.intervals import seed_interval
 from pipelines.seed_spread import CELLS, RETRIEVAL_CELLS, cell_values, read_results
 
@@ -26,10 +27,12 @@ def lever_rows(today: Sequence[Path], lever: Sequence[Path], reranker: str) -> l
     """One row per device and cell of `reranker`: today's mean [interval], the lever's mean,
     whether it is inside, and the paired difference ±t."""
     if len(today) != len(lever) or len(today) < 2:
-        raise SystemExit("error: give the same number (>= 2) of runs for --today and --lever")
+        raise UserError("give the same number (>= 2) of runs for --today and --lever")
     runs = [[cell_values(read_results(p)) for p in paths] for paths in (today, lever)]
     rows = []
     keys = [k for k in runs[0][0] if k[0] == reranker and all(k in r for rs in runs for r in rs)]
+    if not keys:  # else every cell of nothing would pass
+        raise UserError(f"--reranker: {reranker} is in no cell that all the runs share")
     order = {c: i for i, c in enumerate([*CELLS, *RETRIEVAL_CELLS])}
     for _, device, cell in sorted(keys, key=lambda k: (k[1], order[k[2]])):
         base, new = (np.array([r[(reranker, device, cell)] for r in rs]) for rs in runs)
@@ -51,12 +54,19 @@ def main(today: Sequence[Path], lever: Sequence[Path], reranker: str) -> bool:
     return all(row[5] == "yes" for row in rows)
 
 
-if __name__ == "__main__":
+@command
+def cli(argv: Sequence[str] | None = None) -> bool:
+    """Entry point; bad input (a missing or foreign results.json) ends in one `error:` line."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--today", type=Path, nargs="+", required=True)
     parser.add_argument("--lever", type=Path, nargs="+", required=True)
     parser.add_argument("--reranker", default="gcsa")
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     passed = main(args.today, args.lever, args.reranker)
     print("the lever's mean is inside today's interval in every cell" if passed
           else "the lever's mean leaves today's interval in some cell")
+    return passed
+
+
+if __name__ == "__main__":
+    cli()
