@@ -6,11 +6,12 @@ with `matches0` int16 (N_a,) (index into b's keypoints or -1) and `matching_scor
 skipped.
 
 Matchers:
-- `aliked+lightglue` (default), `disk+lightglue`: LightGlue, one pair at a time, on the CPU
-  one pair per torch thread (`threads.spread_items`: faster than each pair on all threads,
-  and the matches equal a 1-thread run's). Pairs are not batched: batching is no faster on a
-  CPU and turns off LightGlue's adaptive depth and width, which is what makes it fast
-  (docs/performance.md).
+- `aliked+lightglue-fast` (default), `aliked+lightglue`, `disk+lightglue`: LightGlue, one pair
+  at a time, on the CPU one pair per torch thread (`threads.spread_items`: faster than each
+  pair on all threads, and the matches equal a 1-thread run's). The `-fast` conf stops and
+  prunes earlier (depth / width confidence 0.9 / 0.95 instead of LightGlue's 0.95 / 0.99).
+  Pairs are not batched: batching is no faster on a CPU and turns off LightGlue's adaptive
+  depth and width, which is what makes it fast (docs/performance.md).
 - `mnn`: mutual nearest neighbours of the (cosine) descriptor similarities with a ratio test
   and a minimum similarity, batched over pairs in torch (pairs of similar keypoint counts
   together, `batch_order`; on the CPU one batch per torch thread); ~100x faster than LightGlue
@@ -56,7 +57,9 @@ confs = {
             "filter_threshold": 0.1,
         },
     },
-    "aliked+lightglue-fast": {  # LightGlue stops and prunes earlier: ~0.75x the time on a CPU
+    # the default: LightGlue stops and prunes earlier, ~0.75x the time on a CPU, localization
+    # recall the same within its seed spread (docs/performance.md, "Levers")
+    "aliked+lightglue-fast": {
         "output": "matches-aliked-lightglue-fast",
         "model": {
             "name": "lightglue",
@@ -81,7 +84,7 @@ confs = {
         "model": {"name": "mnn", "ratio_threshold": 0.95, "min_similarity": 0.5, "batch_size": 32},
     },
 }
-DEFAULT_CONF = "aliked+lightglue"
+DEFAULT_CONF = "aliked+lightglue-fast"
 REQUIRED = ("matches0", "matching_scores0")  # datasets of a complete item
 MATCHERS = ("lightglue", "mnn")
 
