@@ -61,15 +61,18 @@ class InputDropout(nn.Module):
         super().__init__()
         self.p, self.rescale = p, rescale
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor, inplace: bool = False) -> Tensor:
+        """`x` with entries dropped; `inplace` overwrites `x` (the same values, one copy of a
+        large input fewer)."""
         if not self.training or self.p == 0:
             return x
         if x.device.type != "cpu" or x.shape[-1] % 8:
-            return F.dropout(x, self.p, True)
+            return F.dropout(x, self.p, True, inplace)
         bits = torch.empty((*x.shape[:-1], x.shape[-1] // 8), dtype=torch.int64,
                            device=x.device).random_(-2**63, None)  # the full 64-bit range
         dropped = min(round(self.p * 256), 255)  # p < 1 keeps some entries
-        out = torch.where(bits.view(torch.uint8).view(x.shape) >= dropped, x, 0.0)
+        out = (x if inplace else x.clone()).masked_fill_(
+            bits.view(torch.uint8).view(x.shape) < dropped, 0.0)
         return out.mul_(256 / (256 - dropped)) if self.rescale else out
 
 
@@ -171,14 +174,22 @@ class GCSA(Refiner):
         return cls(input_dim, input_dim, output_dim, K, L, num_layers, num_heads, 0,
                    0.0, attn_dropout_p)
 
-    def project(self, desc: Tensor) -> Tensor:
-        """Input dropout, W and L2 normalisation of descriptors (..., D) -> (..., D0)."""
+    def project(self, desc: Tensor, owned: bool = False) -> Tensor:
+        """Input dropout, W and L2 normalisation of descriptors (..., D) -> (..., D0).
+
+        `owned`: `desc` is the caller's fresh copy (a training batch) and may be overwritten.
+        Then, and wherever dropout or W made a new tensor that needs no gradient, dropout and
+        normalisation work in place: the same values as `F.normalize`, without two more copies
+        of the large (B, 1+N, D) input (the training's most memory-bound steps)."""
         if desc.shape[-1] != self.input_dim:
             raise UserError(
                 f"The model was built for {self.input_dim}-D descriptors, got {desc.shape[-1]}-D: "
                 "use a checkpoint trained on the same global descriptor conf."
             )
-        return F.normalize(self.input_proj(self.input_dropout(desc)), dim=-1)
+        x = self.input_proj(self.input_dropout(desc, inplace=owned and not desc.requires_grad))
+        if x.requires_grad or (x is desc and not owned):
+            return F.normalize(x, dim=-1)
+        return x.div_(x.norm(2, -1, keepdim=True).clamp_min(1e-12))  # F.normalize's eps
 
     def affinity_features(self, x: Tensor, affinities: Sequence[Tensor] = ()) -> Tensor:
         """Visual affinity of projected `x` (B, 1+N, D0) with the cut side affinities appended."""
@@ -217,16 +228,17 @@ class GCSA(Refiner):
         """
         return self.member_outputs(desc, affinities)[0]
 
-    def member_outputs(self, desc: Tensor, affinities: Affinities = ()) -> list[Tensor]:
+    def member_outputs(self, desc: Tensor, affinities: Affinities = (), owned: bool = False
+                       ) -> list[Tensor]:
         """`forward` of every member (one for a single model), the input computed once.
         `affinities` may be a function that computes them: it runs on a thread of its own while
-        the descriptors are projected (`threads.beside`)."""
+        the descriptors are projected (`threads.beside`). `owned` as for `project`."""
         if desc.dim() != 3 or desc.shape[1] - 1 < self.K:
             raise ValueError(
                 f"Descriptors must be (B, 1+N, D) with N >= K={self.K}, got {tuple(desc.shape)}."
             )
         pending = beside(affinities) if callable(affinities) else None
-        x = self.project(desc)
+        x = self.project(desc, owned)
         if pending is not None:
             affinities = pending.result()
         if len(self.layers) == 0:
@@ -234,11 +246,12 @@ class GCSA(Refiner):
         a = self.affinity_features(x, affinities)
         return [self.refine(a), *(member.refine(a) for member in self.members)]
 
-    def member_scores(self, desc: Tensor, affinities: Affinities = ()) -> list[Tensor]:
+    def member_scores(self, desc: Tensor, affinities: Affinities = (), owned: bool = False
+                      ) -> list[Tensor]:
         """Per member, the cosine similarity (B, K) of each top-K candidate with the refined
-        query (what the AP loss of each member reads)."""
+        query (what the AP loss of each member reads). `owned` as for `project`."""
         return [(out[:, 1:] @ out[:, :1].transpose(1, 2)).squeeze(-1)
-                for out in self.member_outputs(desc, affinities)]
+                for out in self.member_outputs(desc, affinities, owned)]
 
     def scores(self, desc: Tensor, affinities: Affinities = ()) -> Tensor:
         """Cosine similarity (B, K) of each of the top K candidates with the refined query,

@@ -100,15 +100,23 @@ def affinity_dim(affinities: Sequence[str], L: int) -> int:
 def batch_inputs(
     table: Table, split: Split, rows: Tensor, n: int, affinities: Sequence[str],
     radio_dropout: float = 0.0, affinity_conf: dict | None = None, query_radio_dropout: float = 0.0,
+    buffer: Tensor | None = None,
 ) -> tuple[Tensor, list[Tensor], Tensor]:
-    """Descriptors (B, 1+n, D), affinities and labels (B, n) of queries `rows` of `split`."""
+    """Descriptors (B, 1+n, D), affinities and labels (B, n) of queries `rows` of `split`.
+    The descriptors are written into the front of `buffer` (rows, D) where given: a training
+    reuses one buffer, since a fresh (B, 1+n, D) tensor per step costs as much in page
+    faults as the gather itself."""
     rows = rows.to(split.query.device)
     index = torch.cat([split.query[rows, None], split.candidates[rows, :n]], 1)
     affs = []
     if affinities:
         affs = batch_affinities(list(affinities), table.side, index, radio_dropout, affinity_conf,
                                 query_radio_dropout=query_radio_dropout)
-    return table.desc[index], affs, split.labels[rows, :n]
+    if buffer is None:
+        desc = table.desc[index]
+    else:
+        desc = torch.index_select(table.desc, 0, index.reshape(-1), out=buffer[:index.numel()])
+    return desc.view(*index.shape, -1), affs, split.labels[rows, :n]
 
 
 class Objective(nn.Module):
@@ -125,8 +133,9 @@ class Objective(nn.Module):
             with torch.no_grad():
                 target = self.model.affinity_features(self.model.project(desc), affinities)
             return self.csa(out, target, labels)
+        # `desc` is a fresh batch of `batch_inputs`: the model may overwrite it
         losses = [ap_loss(scores, labels, self.num_bins, self.self_positive)
-                  for scores in self.model.member_scores(desc, affinities)]
+                  for scores in self.model.member_scores(desc, affinities, owned=True)]
         return losses[0] if len(losses) == 1 else torch.stack(losses).mean()
 
 
@@ -249,6 +258,8 @@ def run_stage(run: Training, stage: Stage, objective: Objective, out_dir: Path, 
         if start < stage.epochs and d.rank == 0:
             logger.info(f"Resuming {name} after epoch {start} from {last}.")
     amp = conf["amp"] and d.device.type == "cuda"
+    buffer = run.table.desc.new_empty(
+        ((conf["batch_size"] // d.world) * (model.K + 1), run.table.desc.shape[1]))
     for epoch in range(start, stage.epochs):
         torch.manual_seed(conf["seed"] + zlib.crc32(f"{name}/{epoch}/{d.rank}".encode()))
         loader.sampler.set_epoch(epoch)
@@ -257,7 +268,7 @@ def run_stage(run: Training, stage: Stage, objective: Objective, out_dir: Path, 
         for batch in tqdm(loader, desc=f"{name} epoch {epoch + 1}", disable=d.rank != 0):
             desc, affs, labels = batch_inputs(
                 run.table, run.train, batch, model.K, affinities, stage.radio_dropout,
-                conf["affinity_conf"], stage.query_radio_dropout,
+                conf["affinity_conf"], stage.query_radio_dropout, buffer,
             )
             with torch.autocast("cuda", dtype=torch.bfloat16, enabled=amp):
                 loss = net(desc, affs, labels)

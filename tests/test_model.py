@@ -198,3 +198,27 @@ def test_ensemble_shares_the_input_and_averages_its_members_scores(tmp_path):
     assert ckpt["num_members"] == 3 and len(loaded.members) == 2
     torch.testing.assert_close(loaded.scores(desc), ensemble.scores(desc))
     assert "num_members" not in torch.load(save_checkpoint(tmp_path / "one.pt", single, []))
+
+
+@pytest.mark.parametrize("proj_dim", [D, 10])
+def test_projecting_an_owned_batch_in_place_gives_the_same_values_and_spares_a_lent_one(proj_dim):
+    torch.manual_seed(0)
+    model = GCSA(D, proj_dim, 24, K, L, 1, 4, 0, input_dropout_p=0.3).train()
+    desc = _desc() * 3  # not unit length: the normalisation must act
+    for train in (True, False):
+        model.train(train)
+        torch.manual_seed(1)
+        lent = desc.clone()
+        expected = model.project(lent)
+        assert torch.equal(lent, desc)  # a lent batch is left as it was
+        torch.manual_seed(1)
+        owned = desc.clone()
+        got = model.project(owned, owned=True)
+        assert torch.equal(got, expected)  # the same mask, bit for bit
+        if proj_dim == D:  # W the identity: dropout and normalisation overwrote the batch
+            assert got.data_ptr() == owned.data_ptr()
+    stage1 = GCSA(D, proj_dim, 24, K, L, 0, 4, 0, input_dropout_p=0.3).train()
+    out = stage1.project(desc.clone(), owned=True)
+    assert out.requires_grad == (proj_dim != D)  # W trained: normalised out of place, for autograd
+    if out.requires_grad:
+        out.sum().backward()  # no in-place error

@@ -339,3 +339,13 @@ def test_ddp_gloo_gradients_equal_single_process(toy, tmp_path):
         assert grad.abs().sum() > 0, name
         torch.testing.assert_close(g0[name], grad, rtol=1e-5, atol=1e-7)
         torch.testing.assert_close(g1[name], grad, rtol=1e-5, atol=1e-7)
+
+
+def test_batches_gathered_into_one_buffer_equal_fresh_batches(toy):
+    table, (split,) = load_table([toy / "train.npz"], [toy / "desc.h5"])
+    buffer = table.desc.new_empty((8 * 16, table.desc.shape[1]))
+    for rows in (torch.arange(8), torch.arange(3, 8)):  # a full batch, then a last, short one
+        fresh, _, labels = train.batch_inputs(table, split, rows, 15, [])
+        held, _, held_labels = train.batch_inputs(table, split, rows, 15, [], buffer=buffer)
+        assert held.shape == fresh.shape == (len(rows), 16, D) and torch.equal(held, fresh)
+        assert torch.equal(held_labels, labels) and held.data_ptr() == buffer.data_ptr()
