@@ -486,15 +486,20 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                              "else mnn")
     parser.add_argument("--matches", type=Path, help="existing matches of the labelled pairs")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--exclude_frames", type=int, default=EXCLUDE_FRAMES,
-                        help="--reference_sfm: skip candidates of the same sequence within "
-                             "this many frames of the query")
+    parser.add_argument("--exclude_frames", type=int,
+                        help="--reference_sfm only: skip candidates of the same sequence within "
+                             f"this many frames of the query (default {EXCLUDE_FRAMES})")
     parser.add_argument("--map_session", default="map")
     parser.add_argument("--query_sessions", nargs="+", default=list(VAL_SESSIONS))
     parser.add_argument("--device", help="cpu, cuda or cuda:N (default: cuda if available)")
     args = parser.parse_args(argv)
     if args.reference_sfm is not None and args.mode != "train":
         parser.error("--mode val needs --scene (query_val sessions with ground truth)")
+    if args.scene is not None and args.exclude_frames is not None:
+        parser.error("--exclude_frames is for --reference_sfm: a scene's training queries "
+                     "exclude their whole subsession instead")
+    if args.exclude_frames is None:
+        args.exclude_frames = EXCLUDE_FRAMES
     return args
 
 

@@ -142,3 +142,8 @@ def test_cli(labelled, tmp_path, capsys):
     args = ground_truth.parse_args(["--reference_sfm", str(export), "--exclude_frames", "3",
                                     *common])
     assert args.exclude_frames == 3 and args.matcher is None and args.scene is None
+    assert ground_truth.parse_args(["--reference_sfm", str(export), *common]).exclude_frames == \
+        ground_truth.EXCLUDE_FRAMES
+    with pytest.raises(SystemExit):  # a scene's labels have no use for it: refused, not ignored
+        ground_truth.parse_args(["--scene", "a", "--exclude_frames", "-1", *common])
+    assert "--exclude_frames is for --reference_sfm" in capsys.readouterr().err
