@@ -349,3 +349,15 @@ def test_design_copies_are_turned_so_their_matches_fail_the_true_geometry():
     T_shift = T.copy()
     T_shift[:3, 3] += copy.origin - first.origin
     assert np.median(sampson_error_sq(fundamental_matrix(K, K, T, T_shift), x, x)) < 1e-6
+
+
+def test_row_extrema_of_three_columns_equal_numpys_reductions():
+    from gcsa_hloc.synthetic.render import _max3, _min3
+
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((1000, 3)).astype(np.float32)
+    a[::7, 1] = a[::7, 0]  # ties
+    a[5] = [np.inf, -np.inf, 0.0]
+    a[9, 2] = -0.0
+    assert np.array_equal(_max3(a), a.max(1)) and np.array_equal(_min3(a), a.min(1))
+    assert _max3(a).dtype == a.dtype

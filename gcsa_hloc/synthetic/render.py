@@ -15,6 +15,17 @@ from tqdm import tqdm
 from .layout import Building, Design, Room
 
 
+def _max3(a: np.ndarray) -> np.ndarray:
+    """Row maxima of (N, 3): two elementwise maxima, ~20x faster than numpy's reduction over a
+    3-long axis, the same values."""
+    return np.maximum(np.maximum(a[:, 0], a[:, 1]), a[:, 2])
+
+
+def _min3(a: np.ndarray) -> np.ndarray:
+    """Row minima of (N, 3), as `_max3`."""
+    return np.minimum(np.minimum(a[:, 0], a[:, 1]), a[:, 2])
+
+
 def cast_rays(origins: np.ndarray, dirs: np.ndarray, room: Room, design: Design,
                candidates: list[np.ndarray | None] | None = None):
     """Nearest hit (t, surface, face axis) of rays (N, 3) in a room's local frame.
@@ -37,8 +48,8 @@ def cast_rays(origins: np.ndarray, dirs: np.ndarray, room: Room, design: Design,
         oi, ii = o[idx], inv[idx]
         t1, t2 = (lo - oi) * ii, (hi - oi) * ii
         tmin = np.minimum(t1, t2)
-        tnear = tmin.max(1)
-        hit = (tnear <= np.maximum(t1, t2).min(1)) & (tnear > 1e-6) & (tnear < t[idx])
+        tnear = _max3(tmin)
+        hit = (tnear <= _min3(np.maximum(t1, t2))) & (tnear > 1e-6) & (tnear < t[idx])
         idx, tnear, baxis = idx[hit], tnear[hit], np.argmax(tmin[hit], 1)
         t[idx] = tnear
         axis[idx] = baxis
