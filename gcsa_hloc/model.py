@@ -177,7 +177,7 @@ class GCSA(Refiner):
     def project(self, desc: Tensor, owned: bool = False) -> Tensor:
         """Input dropout, W and L2 normalisation of descriptors (..., D) -> (..., D0).
 
-        `owned`: `desc` is the caller's fresh copy (a training batch) and may be overwritten.
+        `owned`: `desc` is the caller's own copy (a training batch) and may be overwritten.
         Then, and wherever dropout or W made a new tensor that needs no gradient, dropout and
         normalisation work in place: the same values as `F.normalize`, without two more copies
         of the large (B, 1+N, D) input (the training's most memory-bound steps)."""

@@ -120,7 +120,9 @@ def batch_inputs(
 
 
 class Objective(nn.Module):
-    """The training loss of one stage as a module, so DDP wraps model and loss together."""
+    """The training loss of one stage as a module, so DDP wraps model and loss together. Its
+    forward may overwrite `desc` (dropout and normalisation in place, `GCSA.project`): pass a
+    batch of `batch_inputs`, which the training gathers anew for every step."""
 
     def __init__(self, model: GCSA, num_bins: int, self_positive: bool, csa: CSALoss | None = None):
         super().__init__()
@@ -133,7 +135,6 @@ class Objective(nn.Module):
             with torch.no_grad():
                 target = self.model.affinity_features(self.model.project(desc), affinities)
             return self.csa(out, target, labels)
-        # `desc` is a fresh batch of `batch_inputs`: the model may overwrite it
         losses = [ap_loss(scores, labels, self.num_bins, self.self_positive)
                   for scores in self.model.member_scores(desc, affinities, owned=True)]
         return losses[0] if len(losses) == 1 else torch.stack(losses).mean()

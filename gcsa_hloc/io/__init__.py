@@ -23,8 +23,9 @@ from .results import read_results, write_results
 __all__ = [
     "H5Appender", "Held", "LOCK_SUFFIX", "TMP_SUFFIX", "atomic_path", "atomic_paths",
     "check_features", "check_h5_output", "check_keypoints", "clean_temporaries", "ensure_space",
-    "find_pair", "h5_items", "image_group", "keypoint_counts", "list_h5_names", "locked", "names_to_pair",
-    "names_to_pair_old", "opened_h5", "output_path", "pairs_to_retrieval", "read_features",
+    "find_pair", "h5_items", "image_group", "keypoint_counts", "list_h5_names", "locked",
+    "names_to_pair", "names_to_pair_old", "opened_h5", "output_path", "pairs_to_retrieval",
+    "read_features",
     "read_global_descriptors", "read_image_list", "read_keypoints", "read_matches",
     "read_matches_flat", "read_model", "read_model_image_names", "read_npz", "read_pairs",
     "read_results", "temporary_path", "text_lines", "unique_pairs", "write_global_descriptors",
