@@ -7,10 +7,11 @@ that the package loads (and says what to install) without them.
 """
 from __future__ import annotations
 
+import contextlib
 import importlib
 import os
 import types
-from typing import Callable, Mapping
+from typing import Callable, Iterator, Mapping
 
 import torch
 
@@ -53,6 +54,23 @@ def hloc_module(name: str) -> types.ModuleType | None:
         return importlib.import_module(f"hloc.{name}")
     except ImportError:
         return None
+
+
+@contextlib.contextmanager
+def running_hloc(step: str, conf: dict) -> Iterator[None]:
+    """Around a call of hloc's `step` with `conf`: an ImportError inside becomes a user error
+    naming the conf and the module. hloc imports a model's code when it builds it, before it
+    writes anything; some of that code lives in hloc's git submodules (SuperGlue, R2D2,
+    D2-Net), which a clone without `--recursive` lacks."""
+    try:
+        yield
+    except ImportError as err:
+        model = conf.get("model", {}).get("name")
+        raise UserError(
+            f"hloc's {step} cannot build {model!r} (conf {conf.get('output')!r}): {err}. hloc "
+            "keeps some models' code in git submodules: run `git submodule update --init "
+            "--recursive` in hloc's clone, or install the package named."
+        ) from err
 
 
 def lightglue_module() -> types.ModuleType:

@@ -31,7 +31,7 @@ from tqdm import tqdm
 
 from . import logger
 from .backends import (check_known_conf, hloc_module, hloc_names, lightglue_module,
-                       resolve_conf, resolve_device)
+                       resolve_conf, resolve_device, running_hloc)
 from .distributed import h5_share, init_distributed, on_first_rank, rank_note
 from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, command,
                      existing_dir, existing_file, output_dir, positive)
@@ -201,8 +201,10 @@ def _run_hloc(conf: dict, image_dir, export_dir, as_half, image_list, feature_pa
     hloc = hloc_module("extract_features")
     logger.info("Running hloc's extract_features with hloc's conf %s (%s).",
                 conf.get("model", {}).get("name"), conf.get("output"))
-    return Path(hloc.main(conf, Path(image_dir), export_dir, as_half=as_half,
-                          image_list=image_list, feature_path=feature_path, overwrite=overwrite))
+    with running_hloc("extract_features", conf):
+        return Path(hloc.main(conf, Path(image_dir), export_dir, as_half=as_half,
+                              image_list=image_list, feature_path=feature_path,
+                              overwrite=overwrite))
 
 
 def main(

@@ -27,7 +27,8 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from . import logger
-from .backends import check_known_conf, hloc_module, resolve_conf, resolve_device
+from .backends import (check_known_conf, hloc_module, resolve_conf, resolve_device,
+                       running_hloc)
 from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, command,
                      existing_dir, existing_file, output_dir, output_file, positive)
 from .io import (H5Appender, atomic_path, check_h5_output, list_h5_names, opened_h5, output_path,
@@ -211,9 +212,10 @@ def main(
         hloc = hloc_module("extract_features")
         if image_dir is None:
             raise UserError("hloc's global extractors need image_dir.")
-        return Path(hloc.main(conf, Path(image_dir), export_dir, as_half=as_half,
-                              image_list=image_list, feature_path=global_path,
-                              overwrite=overwrite))
+        with running_hloc("extract_features", conf):
+            return Path(hloc.main(conf, Path(image_dir), export_dir, as_half=as_half,
+                                  image_list=image_list, feature_path=global_path,
+                                  overwrite=overwrite))
     if features is None or not Path(features).exists():
         raise MissingInputError(f"Local features file {features} does not exist.")
     features = Path(features)

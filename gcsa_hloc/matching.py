@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 from . import logger
 from .backends import (check_known_conf, hloc_module, hloc_names, lightglue_module,
-                       resolve_conf, resolve_device)
+                       resolve_conf, resolve_device, running_hloc)
 from .distributed import h5_share, init_distributed, on_first_rank, rank_note
 from .errors import (FormatError, MissingInputError, UnknownNameError, UserError, command,
                      existing_file, output_dir)
@@ -351,8 +351,9 @@ def main(
         hloc = hloc_module("match_features")
         logger.info("Running hloc's match_features with hloc's conf %s (%s).",
                     conf.get("model", {}).get("name"), conf.get("output"))
-        return on_first_rank(d, lambda: Path(hloc.main(conf, Path(pairs), features, export_dir,
-                                                       matches, features_ref, overwrite)))
+        with running_hloc("match_features", conf):
+            return on_first_rank(d, lambda: Path(hloc.main(
+                conf, Path(pairs), features, export_dir, matches, features_ref, overwrite)))
     pairs = Path(pairs)
     if not (isinstance(features, Path) or Path(features).exists()):
         if export_dir is None:

@@ -21,12 +21,13 @@ GT_NAMES = [f"{SESSION}/{cam}/{t}.jpg" for cam in ("hetlf", "hetrf")
             for t in (326479217, 327479217)] + [f"{SESSION}/hetlf/328479217.jpg"]
 
 
-def with_fake_hloc(code: str, tmp_path: Path) -> tuple[subprocess.CompletedProcess, list[dict]]:
-    """Run `code` in a fresh interpreter where the fake hloc is importable; returns the process
-    and the calls of hloc's steps it made."""
+def with_fake_hloc(code: str, tmp_path: Path, **env: str
+                   ) -> tuple[subprocess.CompletedProcess, list[dict]]:
+    """Run `code` in a fresh interpreter where the fake hloc is importable (`env`: more
+    environment variables); returns the process and the calls of hloc's steps it made."""
     calls = tmp_path / "calls.jsonl"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(FAKE_HLOC), str(ROOT)]),
-           "FAKE_HLOC_CALLS": str(calls)}
+           "FAKE_HLOC_CALLS": str(calls), **env}
     proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env,
                           capture_output=True, text=True, timeout=300)
     lines = calls.read_text().splitlines() if calls.exists() else []
@@ -120,6 +121,27 @@ def test_hloc_matcher_confs_run_by_hloc(tmp_path):
         tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert [c["conf"]["output"] for c in calls] == ["matches-superglue", "matches-aliked-lightglue"]
+
+
+@pytest.mark.parametrize("module, args, missing", [
+    ("matching", "'--pairs', 'pairs.txt', '--features', 'f.h5', '--matches', 'm.h5', "
+     "'--conf', 'superglue'", "SuperGluePretrainedNetwork"),
+    ("features", "'--conf', 'r2d2', '--image_dir', 'images', '--export_dir', 'out'", "extract"),
+    ("global_features", "'--conf', 'dir', '--image_dir', 'images', '--export_dir', 'out'",
+     "dirtorch"),
+])
+def test_an_hloc_model_without_its_submodule_is_a_user_error(tmp_path, module, args, missing):
+    (tmp_path / "images").mkdir()
+    (tmp_path / "pairs.txt").write_text("a.jpg b.jpg\n")
+    (tmp_path / "f.h5").touch()
+    proc, calls = with_fake_hloc(f"from gcsa_hloc import {module}\n{module}.cli([{args}])\n",
+                                 tmp_path, FAKE_HLOC_NO_SUBMODULES="1")
+    assert proc.returncode == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    error = proc.stderr.strip().splitlines()[-1]
+    assert error.startswith("error: hloc's ") and f"No module named '{missing}'" in error
+    assert "git submodule update --init --recursive" in error
+    assert calls == [] and not (tmp_path / "out").exists()
 
 
 def test_a_conf_name_means_one_conf(tmp_path):
