@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 import torch
-from benchmarks.dev.item_threads import run_inputs
+from benchmarks.dev.item_threads import pair_inputs, run_inputs
 from benchmarks.dev.step_revisions import one
 
 from gcsa_hloc import features
@@ -115,8 +115,7 @@ def sampled_floor(outputs: Path, num_images: int, num_pairs: int,
     n_images, n_map, n_query = run_counts(outputs)
     conf, extractor, images, matcher, map_inputs = run_inputs(
         outputs, num_images, num_pairs, pair_files=[MAP_PAIRS], scene_dir=scene_dir)
-    query_inputs = run_inputs(outputs, 2, num_pairs, pair_files=[QUERY_PAIRS],
-                              scene_dir=scene_dir)[4]
+    query_inputs = pair_inputs(outputs, num_pairs, pair_files=[QUERY_PAIRS])
 
     def extract(image: np.ndarray) -> dict:
         return features.extract_image(extractor, image, conf)

@@ -58,36 +58,44 @@ def compare(what: str, fn: Callable, items: list, threads: int) -> None:
           f"{same(spread, reference)}")
 
 
+def pair_inputs(outputs: Path, num_pairs: int, seed: int = 0,
+                pair_files: Sequence[str] = ("*/pairs.txt",)) -> list[tuple[dict, dict]]:
+    """The features of `num_pairs` pairs of the `pair_files` (globs in `outputs/pairs`) of the
+    run in `outputs`, sampled; SystemExit with one line if it has no features file or pairs."""
+    feats = sorted((outputs / "features").glob("*/features.h5"))
+    pairs = sorted({p for pattern in pair_files for f in sorted((outputs / "pairs").glob(pattern))
+                    for p in read_pairs(f)})
+    if len(feats) != 1 or not pairs:
+        raise SystemExit(f"error: --outputs {outputs} is not the folder of one finished "
+                         f"lamar_localize run (one features file, pairs {list(pair_files)}).")
+    pairs = random.Random(seed).sample(pairs, min(num_pairs, len(pairs)))
+    with matching.FeatureCache(feats) as cache:
+        return [(cache.get(a), cache.get(b)) for a, b in pairs]
+
+
 def run_inputs(outputs: Path, num_images: int, num_pairs: int, seed: int = 0,
                pair_files: Sequence[str] = ("*/pairs.txt",), scene_dir: Path | None = None
                ) -> tuple[dict, torch.nn.Module, list, matching.LightGlueMatcher, list]:
     """The default local feature conf, its extractor and `num_images` decoded images, the
-    default LightGlue matcher and the features of `num_pairs` pairs of the `pair_files` (globs
-    in `outputs/pairs`), sampled from the run in `outputs` (on `scene_dir`, or on the scene it
+    default LightGlue matcher and the features of `num_pairs` pairs of the `pair_files`
+    (`pair_inputs`), sampled from the run in `outputs` (on `scene_dir`, or on the scene it
     generated); SystemExit with one line if `outputs` is not one finished run."""
-    feats = sorted((outputs / "features").glob("*/features.h5"))
-    pairs = sorted({p for pattern in pair_files for f in sorted((outputs / "pairs").glob(pattern))
-                    for p in read_pairs(f)})
+    inputs = pair_inputs(outputs, num_pairs, seed, pair_files)
     scenes = [scene_dir / "sessions"] if scene_dir else sorted(
         (outputs / "scenes").glob("*/sessions"))
-    if len(feats) != 1 or not pairs or len(scenes) != 1:
-        raise SystemExit(f"error: --outputs {outputs} is not the folder of one finished "
-                         "lamar_localize run on a synthetic scene (one features file, its "
-                         "pairs, one scene).")
-    rng = random.Random(seed)
+    if len(scenes) != 1:
+        raise SystemExit(f"error: --outputs {outputs} is not the folder of one lamar_localize "
+                         "run on a synthetic scene (give its --scene_dir).")
     image_dir = scenes[0]
     names = sorted(str(p.relative_to(image_dir)) for p in image_dir.rglob("*.jpg"))
     if not names:
         raise SystemExit(f"error: --outputs {outputs}: its scene {image_dir} holds no image.")
-    names = rng.sample(names, min(num_images, len(names)))
-    pairs = rng.sample(pairs, min(num_pairs, len(pairs)))
+    names = random.Random(seed).sample(names, min(num_images, len(names)))
     conf = features.confs[features.DEFAULT_CONF]
     extractor = features.build_extractor(conf["model"], torch.device("cpu"))
     images = [features.read_image(image_dir / n, n) for n in names]
     matcher = matching.LightGlueMatcher(matching.confs[matching.DEFAULT_CONF]["model"],
                                         torch.device("cpu"))
-    with matching.FeatureCache(feats) as cache:
-        inputs = [(cache.get(a), cache.get(b)) for a, b in pairs]
     return conf, extractor, images, matcher, inputs
 
 
