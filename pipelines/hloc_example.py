@@ -33,14 +33,14 @@ from typing import Sequence
 from gcsa_hloc import (features, global_features, logger, matching, pairs_from_gcsa, side_info,
                        train_conf)
 from gcsa_hloc.errors import (MissingInputError, UserError, about, command, existing_dir,
-                              existing_file, output_dir, positive)
+                              existing_file, output_dir, output_file, positive)
 from gcsa_hloc.evaluate import POSE_THRESHOLDS, match_names, pose_errors, pose_recall
 from gcsa_hloc.hloc_compat import localize_sfm, pairs_from_retrieval, triangulation
 from gcsa_hloc.hloc_export import QUERY_GT, QUERY_LIST, REFERENCE
 from gcsa_hloc.triangulation import quiet_colmap
 from gcsa_hloc.io import read_image_list, read_model, read_results, write_top_pairs
 from gcsa_hloc.model import read_checkpoint
-from gcsa_hloc.report import Column, format_header, format_row
+from gcsa_hloc.report import Column, format_header, format_row, write_json
 from pipelines import train_from_sfm
 
 # the recall table, printed a row at a time as the query sessions are localized
@@ -83,6 +83,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--num_loc", type=int, nargs="+", default=[10],
                         help="retrieved images per query (several: one localization each)")
     parser.add_argument("--num_candidates", type=int, default=100)
+    parser.add_argument("--json", type=Path,
+                        help="recall as JSON in the main job's results.json layout, which "
+                             "pipelines.seed_spread reads (default: <outputs>/results.json)")
     return parser.parse_args(argv)
 
 
@@ -113,6 +116,7 @@ def check_args(args: argparse.Namespace) -> tuple[list[str], list[str], dict | N
             raise MissingInputError(f"--dataset: {path} does not exist: is {args.dataset} in "
                                     "hloc's layout (python -m gcsa_hloc.hloc_export)?")
     output_dir("--outputs", args.outputs, [args.dataset])
+    output_file("--json", args.json, [args.dataset, args.checkpoint])
     with about("--dataset"):
         db_names = sorted(im.name for im in read_model(args.dataset / REFERENCE).images.values())
         query_names = read_image_list(args.dataset / QUERY_LIST)
@@ -156,6 +160,7 @@ def run(args: argparse.Namespace) -> dict:
 
     print(format_header(COLUMNS))
     report: dict = {}
+    heldout = None  # the trained checkpoint's held-out place (train_from_sfm)
     for reranker in args.reranker:
         loc_pairs = outputs / f"pairs-query-{reranker}{max(num_loc)}.txt"
         if reranker == "none":  # the hloc original
@@ -173,14 +178,40 @@ def run(args: argparse.Namespace) -> dict:
                                  query_prefix="query", db_model=reference_sfm,
                                  reranker=reranker, num_candidates=args.num_candidates,
                                  checkpoint=checkpoint, side_info=side)
+            heldout = read_checkpoint(checkpoint).get("heldout")
         loc_matches = matching.main(args.matcher, loc_pairs, feature_conf["output"], outputs)
         for k, pairs_k in write_top_pairs(loc_pairs, num_loc).items():
             results = outputs / f"results-{reranker}{k}.txt"
             localize_sfm.main(reference_sfm, queries, pairs_k, feature_path, loc_matches, results)
             if gt is not None:
                 report.setdefault(reranker, {})[k] = recall_table(results, gt, f"{reranker} top{k}")
+    if gt is not None:
+        path = args.json or outputs / "results.json"
+        write_json(path, results_json(args, report, heldout))
+        logger.info("Recall in %s.", path)
     logger.info("Results in %s.", outputs)
     return report
+
+
+def results_json(args: argparse.Namespace, report: dict, heldout: dict | None) -> dict:
+    """The recall `report` in the main job's results.json layout (re-ranker -> localization ->
+    query session -> top<k> -> threshold), so that `pipelines.seed_spread` takes the runs of
+    several datasets or training seeds; with a held-out place, its mAP@10 without and with
+    GCSA as the retrieval of a "heldout" device (their difference is the held-out gain)."""
+    out: dict = {"dataset": str(args.dataset), "train_seed": args.train_seed,
+                 "matcher": args.matcher, "rerankers": {}}
+    for reranker, tops in report.items():
+        localization: dict = {}
+        for k, sessions in tops.items():
+            for session, table in sessions.items():
+                entry = localization.setdefault(session, {"num_queries": table["num_queries"]})
+                entry[f"top{k}"] = {th: table[th] for th in POSE_THRESHOLDS}
+        out["rerankers"][reranker] = {"localization": localization}
+        if heldout is not None and reranker in ("none", "gcsa"):
+            out["rerankers"][reranker]["retrieval"] = {
+                "heldout": {"map@10": heldout[f"map10_{reranker}"],
+                            "num_queries": heldout["queries"]}}
+    return out
 
 
 if __name__ == "__main__":

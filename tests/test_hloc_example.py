@@ -1,4 +1,5 @@
 """End to end: the hloc-style example pipeline on the tiny scene exported to hloc's layout."""
+import json
 import shutil
 from pathlib import Path
 
@@ -7,7 +8,7 @@ import pytest
 
 from gcsa_hloc import features, hloc_export, pairs_from_gcsa
 from gcsa_hloc.capture import Capture
-from gcsa_hloc.evaluate import match_names, pose_errors
+from gcsa_hloc.evaluate import POSE_THRESHOLDS, match_names, pose_errors
 from gcsa_hloc.io import pairs_to_retrieval, read_pairs, read_results
 from gcsa_hloc.model import read_checkpoint
 from pipelines import hloc_example
@@ -97,6 +98,32 @@ def test_pairs_and_checkpoint(run, tmp_path):
     # the held-out place, queried against the other recordings only, must not claim it does,
     # so that every re-ranking with this checkpoint warns (`report_heldout`).
     assert low <= 0.0, heldout
+
+
+def test_results_json_is_what_seed_spread_reads(run, tmp_path):
+    """results.json holds the recall table in the main job's layout and the held-out place's
+    mAP@10; seed_spread over two runs gives their values and the held-out gain."""
+    from pipelines import seed_spread
+
+    dataset, outputs, report = run
+    results = json.loads((outputs / "results.json").read_text())
+    assert set(results["rerankers"]) == {"none", "gcsa"}
+    for reranker in ("none", "gcsa"):
+        loc = results["rerankers"][reranker]["localization"]
+        assert set(loc) == set(report[reranker][1])
+        for session in loc:
+            for k in (1, 10):
+                assert loc[session][f"top{k}"] == {
+                    th: report[reranker][k][session][th] for th in POSE_THRESHOLDS}
+    heldout = read_checkpoint(next((outputs / "gcsa").glob("train/gcsa-*/gcsa.pt")))["heldout"]
+    assert results["rerankers"]["gcsa"]["retrieval"]["heldout"]["map@10"] == heldout["map10_gcsa"]
+    shutil.copy(outputs / "results.json", tmp_path / "again.json")
+    table = seed_spread.main([outputs / "results.json", tmp_path / "again.json"])
+    top1 = next(cell for cell, key in seed_spread.CELLS.items() if key == ("top1", "5deg_1m"))
+    phone = table["gcsa"]["query_val_phone"][top1]
+    assert phone["mean"] == phone["min"] == report["gcsa"][1]["query_val_phone"]["5deg_1m"]
+    gain = table["gcsa - none"]["heldout"]["mAP@10"]
+    assert gain["mean"] == pytest.approx(heldout["gain"]) and gain["std"] == 0
 
 
 def test_heldout_gain_is_logged_and_warned_about(caplog):

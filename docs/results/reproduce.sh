@@ -32,3 +32,26 @@ run python -m pipelines.seed_spread --train_seeds 0 1 2 3 4 -- "${MAIN[@]}" --sc
 #    features and everything after them (own outputs folder: the cache cannot tell).
 ATEN_CPU_CAPABILITY=default run python -m pipelines.lamar_localize --outputs "$OUT-aten-default" \
     --reranker none gcsa --no_pictures
+
+# 5. The hloc drop-in (pipelines.hloc_example: GCSA trained on the reference model alone, no
+#    radio) on the hloc exports of step 1's five scenes, and on step 3's scene over 5 training
+#    seeds; each run's recall and held-out gain in a results.json that seed_spread reads.
+HLOC=(--reranker none gcsa --num_loc 1 10 --matcher mnn)
+export_scene() {  # the hloc layout of a scene, once
+    [ -d "$2/images" ] || run python -m gcsa_hloc.hloc_export --scene "$1" --output "$2"
+}
+for seed in 0 1 2 3 4; do
+    name=synthetic-default-seed$seed
+    export_scene "$OUT/scenes/$name" "$OUT/hloc/datasets/$name"
+    run python -m pipelines.hloc_example --dataset "$OUT/hloc/datasets/$name" \
+        --outputs "$OUT/hloc/outputs/$name" "${HLOC[@]}"
+done
+run python -m pipelines.seed_spread "$OUT"/hloc/outputs/synthetic-default-seed{0,1,2,3,4}/results.json
+name=$(basename "$scene")
+export_scene "$scene" "$OUT/hloc/datasets/$name"
+for seed in 0 1 2 3 4; do
+    run python -m pipelines.hloc_example --dataset "$OUT/hloc/datasets/$name" \
+        --outputs "$OUT/hloc/outputs/$name" "${HLOC[@]}" --train_seed "$seed" \
+        --json "$OUT/hloc/outputs/$name/results-train$seed.json"
+done
+run python -m pipelines.seed_spread "$OUT/hloc/outputs/$name"/results-train{0,1,2,3,4}.json
