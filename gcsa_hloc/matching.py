@@ -233,7 +233,7 @@ def mutual_nn(desc0: torch.Tensor, desc1: torch.Tensor, mask0: torch.Tensor, mas
     """
     desc0 = torch.nn.functional.normalize(desc0, dim=-1)
     desc1 = torch.nn.functional.normalize(desc1, dim=-1)
-    sim = torch.einsum("bnd,bmd->bnm", desc0, desc1)
+    sim = desc0 @ desc1.transpose(1, 2)
     sim[~mask0] = -2.0  # padded rows, then columns: writes only those (a mask over all is 16x)
     sim.transpose(1, 2)[~mask1] = -2.0
     k = min(2, sim.shape[2])

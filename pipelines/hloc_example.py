@@ -15,7 +15,10 @@ signatures (`gcsa_hloc.hloc_compat`). Features and matches go through `gcsa_hloc
 `superglue`) by hloc's own extract_features / match_features, and hloc's conf of a name we
 define too as `hloc:<name>` (e.g. `hloc:aliked-n16`).
 Global descriptors are our offline VLAD (hloc's NetVLAD would download weights). Outputs are cached as hloc does:
-features and matches skip what is stored, the triangulated model is built once.
+features and matches skip what is stored, the triangulated model is built once. The recall
+table is also written as `results.json` (`--json`) in the main job's layout, with the held-out
+place's mAP@10 of the training: `python -m pipelines.seed_spread A/results.json B/results.json
+...` gives the spread of the drop-in over datasets or training seeds.
 
 Dataset layout (`python -m gcsa_hloc.hloc_export` writes it from a LaMAR/synthetic scene):
 `images/`, `reference_model/` (posed database images, COLMAP), `queries/queries_with_intrinsics.txt`
