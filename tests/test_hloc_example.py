@@ -115,6 +115,9 @@ def test_results_json_is_what_seed_spread_reads(run, tmp_path):
             for k in (1, 10):
                 assert loc[session][f"top{k}"] == {
                     th: report[reranker][k][session][th] for th in POSE_THRESHOLDS}
+                for th, (low, high) in loc[session][f"top{k}_ci95"].items():
+                    assert low <= loc[session][f"top{k}"][th] <= high
+                    assert high - low > 0 or loc[session][f"top{k}"][th] in (0.0, 100.0)
     heldout = read_checkpoint(next((outputs / "gcsa").glob("train/gcsa-*/gcsa.pt")))["heldout"]
     assert results["rerankers"]["gcsa"]["retrieval"]["heldout"]["map@10"] == heldout["map10_gcsa"]
     shutil.copy(outputs / "results.json", tmp_path / "again.json")
@@ -124,6 +127,14 @@ def test_results_json_is_what_seed_spread_reads(run, tmp_path):
     assert phone["mean"] == phone["min"] == report["gcsa"][1]["query_val_phone"]["5deg_1m"]
     gain = table["gcsa - none"]["heldout"]["mAP@10"]
     assert gain["mean"] == pytest.approx(heldout["gain"]) and gain["std"] == 0
+
+
+def test_a_rig_frames_cameras_are_one_bootstrap_unit():
+    rig = "query_val_hololens/raw_data/hl_0/images"
+    names = [f"{rig}/hetlf/1.jpg", f"{rig}/hetrf/1.jpg", f"{rig}/hetlf/2.jpg",
+             "query_val_phone/raw_data/ios_0/images/1.jpg", "query/day/nexus4/IMG_1.jpg"]
+    units = hloc_example.query_frames(names)
+    assert units[0] == units[1] and len(set(units)) == 4
 
 
 def test_heldout_gain_is_logged_and_warned_about(caplog):
