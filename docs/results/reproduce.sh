@@ -32,6 +32,8 @@ run python -m pipelines.seed_spread --train_seeds 0 1 2 3 4 -- "${MAIN[@]}" --sc
 #    features and everything after them (own outputs folder: the cache cannot tell).
 ATEN_CPU_CAPABILITY=default run python -m pipelines.lamar_localize --outputs "$OUT-aten-default" \
     --reranker none gcsa --no_pictures
+ATEN_CPU_CAPABILITY=default run python -m pipelines.lamar_localize --outputs "$OUT-aten-default" \
+    --reranker none gcsa --no_pictures --scene_dir "$scene"
 
 # 5. The hloc drop-in (pipelines.hloc_example: GCSA trained on the reference model alone, no
 #    radio) on the hloc exports of step 1's five scenes, and on step 3's scene over 5 training
