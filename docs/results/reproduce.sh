@@ -6,7 +6,7 @@
 #
 # docs/results/reproduce.log is the log behind the README's figures. Steps already in the
 # outputs folder ($OUTPUTS, default outputs/) are reused; from an empty one this takes about
-# 100 minutes on 2 CPU cores (each scene seed's features and LightGlue matching dominate).
+# 110 minutes on 2 CPU cores (each scene seed's features and LightGlue matching dominate).
 set -euo pipefail
 OUT=${OUTPUTS:-outputs}
 TIMEFORMAT="wall time: %1R s"
