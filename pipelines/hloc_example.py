@@ -30,16 +30,15 @@ and, for the recall table, `queries/queries_gt.txt` (hloc results format).
 from __future__ import annotations
 
 import argparse
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from typing import Sequence
-
-import numpy as np
 
 from gcsa_hloc import (features, global_features, logger, matching, pairs_from_gcsa, side_info,
                        train_conf)
 from gcsa_hloc.errors import (MissingInputError, UserError, about, command, existing_dir,
                               existing_file, output_dir, output_file, positive)
-from gcsa_hloc.evaluate import POSE_THRESHOLDS, match_names, pose_errors, pose_successes
+from gcsa_hloc.evaluate import (POSE_THRESHOLDS, frame_units, match_names, pose_errors,
+                                pose_successes)
 from gcsa_hloc.hloc_compat import localize_sfm, pairs_from_retrieval, triangulation
 from gcsa_hloc.hloc_export import QUERY_GT, QUERY_LIST, REFERENCE
 from gcsa_hloc.intervals import mean_interval
@@ -54,21 +53,14 @@ COLUMNS = (Column("re-ranker", 14, "<"), Column("session", 22, "<"), Column("#q"
            *(Column(f"({deg:g}°, {m:g}m)", 14) for deg, m in POSE_THRESHOLDS.values()))
 
 
-def query_frames(names: Sequence[str]) -> np.ndarray:
-    """The bootstrap unit of each query image: its name without its folder, so that the cameras
-    of a LaMAR rig frame (.../images/<camera>/<timestamp>.jpg) are resampled together. Other
-    layouts' names stay apart unless two folders hold the same file name (then together)."""
-    return np.array([str(PurePosixPath(n).parent.parent / PurePosixPath(n).name) for n in names])
-
-
 def recall_table(results: Path, gt: dict, label: str) -> dict:
     """Pose recall per query session (first name component) at LaMAR's thresholds, in percent,
-    with its 95 % bootstrap interval under "ci95" (query frames resampled, `query_frames`)."""
+    with its 95 % bootstrap interval under "ci95" (query frames resampled, `frame_units`)."""
     est = match_names(read_results(results), list(gt), str(results))
     table = {}
     for session in sorted({n.split("/")[0] for n in gt}):
         sub = {n: T for n, T in gt.items() if n.split("/")[0] == session}
-        units = query_frames(list(sub))
+        units = frame_units(list(sub))
         recall = {th: mean_interval(ok, units).scaled(100)
                   for th, ok in pose_successes(*pose_errors(est, sub)).items()}
         table[session] = {"num_queries": len(sub), **{th: r.value for th, r in recall.items()},
@@ -225,7 +217,7 @@ def results_json(args: argparse.Namespace, report: dict, heldout: dict | None) -
                 entry[f"top{k}"] = {th: table[th] for th in POSE_THRESHOLDS}
                 entry[f"top{k}_ci95"] = table["ci95"]
         out["rerankers"][reranker] = {"localization": localization}
-        if heldout is not None and reranker in ("none", "gcsa"):
+        if heldout is not None:
             out["rerankers"][reranker]["retrieval"] = {
                 "heldout": {"map@10": heldout[f"map10_{reranker}"],
                             "num_queries": heldout["queries"]}}

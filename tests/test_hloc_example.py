@@ -133,7 +133,7 @@ def test_a_rig_frames_cameras_are_one_bootstrap_unit():
     rig = "query_val_hololens/raw_data/hl_0/images"
     names = [f"{rig}/hetlf/1.jpg", f"{rig}/hetrf/1.jpg", f"{rig}/hetlf/2.jpg",
              "query_val_phone/raw_data/ios_0/images/1.jpg", "query/day/nexus4/IMG_1.jpg"]
-    units = hloc_example.query_frames(names)
+    units = hloc_example.frame_units(names)
     assert units[0] == units[1] and len(set(units)) == 4
 
 
