@@ -191,15 +191,20 @@ def _existing(flag: str | None, path: Path | str | None, is_kind: Callable[[Path
         raise UserError(f"{prefix}{path} is not {kind}.")
 
 
-def output_file(flag: str, path: Path | str | None, inputs: Sequence[Path | str | None] = ()
-                ) -> None:
-    """Refuse an output file path that is a folder, lies under a file, or is one of `inputs`
-    (writing there would replace an input)."""
+def output_file(flag: str, path: Path | str | None, inputs: Sequence[Path | str | None] = (),
+                folders: Sequence[Path | str] = ()) -> None:
+    """Refuse an output file path that is a folder (or one of the `folders` the command will
+    write into, or above one), lies under a file, or is one of `inputs` (writing there would
+    replace an input)."""
     if path is None:
         return
     path = Path(path)
     if path.is_dir():
         raise UserError(f"{flag}: {path} is a folder, not a file.")
+    for folder in map(Path, folders):
+        if path.resolve() == folder.resolve() or path.resolve() in folder.resolve().parents:
+            raise UserError(f"{flag}: {path} is a folder the command writes into ({folder}), "
+                            "not a file.")
     for parent in path.parents:
         if parent.exists():
             if not parent.is_dir():

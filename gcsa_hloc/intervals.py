@@ -1,5 +1,5 @@
-"""95 % intervals of the reported numbers: a bootstrap over query frames, and a t interval over
-seeds.
+"""95 % intervals of the reported numbers: a bootstrap over query frames, and t intervals over
+seeds (of their mean, and where one more run falls).
 
 A recall or mAP is a mean over items (query images, or LaMAR's rig cameras), but the items of
 one query frame (every camera of a HoloLens rig at one timestamp) succeed or fail together, so
@@ -116,6 +116,19 @@ def seed_interval(values: np.ndarray) -> Interval:
     half = float(t * values.std(ddof=1) / np.sqrt(n))
     mean = float(values.mean())
     return Interval(mean, mean - half, mean + half)
+
+
+def prediction_interval(values: np.ndarray) -> Interval:
+    """Mean over runs with the 95 % Student t prediction interval of one more run of the same
+    kind: mean ± t sd sqrt(1 + 1/n) (where a new scene seed, training or machine lands, unlike
+    the interval of the mean); NaN bounds for one run."""
+    values = np.asarray(values, np.float64)
+    mean = seed_interval(values)
+    n = len(values)
+    if n < 2:
+        return mean
+    half = (mean.high - mean.value) * np.sqrt(n + 1)  # t sd / sqrt(n) -> t sd sqrt(1 + 1/n)
+    return Interval(mean.value, mean.value - half, mean.value + half)
 
 
 def paired_differences(a: Mapping[str, Any], b: Mapping[str, Any], factor: float = 1.0

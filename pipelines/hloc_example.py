@@ -35,6 +35,7 @@ from typing import Sequence
 
 from gcsa_hloc import (features, global_features, logger, matching, pairs_from_gcsa, side_info,
                        train_conf)
+from gcsa_hloc.environment import numeric_environment
 from gcsa_hloc.errors import (MissingInputError, UserError, about, command, existing_dir,
                               existing_file, output_dir, output_file, positive)
 from gcsa_hloc.evaluate import (POSE_THRESHOLDS, frame_units, match_names, pose_errors,
@@ -125,7 +126,7 @@ def check_args(args: argparse.Namespace) -> tuple[list[str], list[str], dict | N
             raise MissingInputError(f"--dataset: {path} does not exist: is {args.dataset} in "
                                     "hloc's layout (python -m gcsa_hloc.hloc_export)?")
     output_dir("--outputs", args.outputs, [args.dataset])
-    output_file("--json", args.json, [args.dataset, args.checkpoint])
+    output_file("--json", args.json, [args.dataset, args.checkpoint], [args.outputs])
     with about("--dataset"):
         db_names = sorted(im.name for im in read_model(args.dataset / REFERENCE).images.values())
         query_names = read_image_list(args.dataset / QUERY_LIST)
@@ -208,7 +209,7 @@ def results_json(args: argparse.Namespace, report: dict, heldout: dict | None) -
     several datasets or training seeds; with a held-out place, its mAP@10 without and with
     GCSA as the retrieval of a "heldout" device (their difference is the held-out gain)."""
     out: dict = {"dataset": str(args.dataset), "train_seed": args.train_seed,
-                 "matcher": args.matcher, "rerankers": {}}
+                 "matcher": args.matcher, "environment": numeric_environment(), "rerankers": {}}
     for reranker, tops in report.items():
         localization: dict = {}
         for k, sessions in tops.items():

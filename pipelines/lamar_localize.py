@@ -15,7 +15,8 @@ session files, and the keys of the steps before it. A re-run with the same input
 nothing, a changed input recomputes what depends on it, and h5 outputs are appended in place
 (locked, resumable), so concurrent runs into one `--outputs` share their work safely. The
 report goes to `--outputs/results/<scene folder name>/`, with the wall time of each step that ran
-(`results-timings.json` beside `results.json`: the printed "Time per step").
+(`results-timings.json` beside `results.json`: the printed "Time per step", and the numeric
+libraries' versions, SIMD levels and threads, `environment.numeric_environment`).
 
 `--device` (default: CUDA when available) is passed to every step that runs a network. On CUDA
 the labels are matched with LightGlue (`--matcher`, the mission's ground truth) and GCSA trains
@@ -54,6 +55,7 @@ from gcsa_hloc import (
 from gcsa_hloc.backends import resolve_device
 from gcsa_hloc.capture import Capture, ImageRecord, read_trajectories
 from gcsa_hloc.distributed import init_distributed, on_first_rank
+from gcsa_hloc.environment import numeric_environment
 from gcsa_hloc.evaluate import (POSE_THRESHOLDS, expanded_frames, lamar_pose_errors, pose_errors,
                                 pose_successes, ranked_relevance, retrieval_per_query)
 from gcsa_hloc.errors import (MAX_COUNT, FormatError, UnknownNameError, UserError, about,
@@ -618,7 +620,8 @@ def check_args(args: argparse.Namespace) -> None:
     local_conf(args)
     existing_dir("--scene_dir", args.scene_dir)
     output_dir("--outputs", args.outputs, [args.scene_dir])
-    output_file("--json", args.json, [args.scene_dir, args.checkpoint, args.csa_checkpoint])
+    output_file("--json", args.json, [args.scene_dir, args.checkpoint, args.csa_checkpoint],
+                [args.outputs])
     for flag in ("checkpoint", "csa_checkpoint"):
         existing_file(f"--{flag}", getattr(args, flag))
         if getattr(args, flag) is not None:
@@ -709,7 +712,8 @@ def write_report(r: Run, rankings: dict[str, Step], localized: dict[tuple[str, i
     print(report.localization_table(results, POSE_THRESHOLDS))
     print(r.timer.summary())
     report.write_json(json_path.with_name(f"{json_path.stem}-timings.json"),
-                      {"seconds": r.timer.times, "network_seconds": r.timer.network})
+                      {"seconds": r.timer.times, "network_seconds": r.timer.network,
+                       "environment": numeric_environment()})
     logger.info("Results in %s.", json_path)
     return results
 

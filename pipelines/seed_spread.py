@@ -20,21 +20,24 @@ or reads the results.json of runs made before:
 Both print, per re-ranker and device, `mean ±t [min, max]` of top-1 / top-10 recall at both pose
 thresholds, of mAP@10 and of R@10 (±t: half the 95 % Student t interval of the mean over the
 runs), and the same for each re-ranker's difference to `none` run by run (rows `<name> - none`,
-paired by run); `--output` writes it as JSON (with `--seeds` by default into `--outputs`).
+paired by run); then the 95 % prediction interval of each cell, where one more run of the same
+kind (another seed, or the same command on another machine) is expected to land, and with
+`--compare RUN.json ...` the cells of other runs outside it. `--output` writes the table as JSON
+(with `--seeds` by default into `--outputs`).
 """
 from __future__ import annotations
 
 import argparse
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
 from gcsa_hloc import logger, report
 from gcsa_hloc.errors import FormatError, UserError, command, existing_file, output_file, positive
 from gcsa_hloc.evaluate import POSE_THRESHOLDS
-from gcsa_hloc.intervals import seed_interval
+from gcsa_hloc.intervals import prediction_interval, seed_interval
 from pipelines import lamar_localize
 
 # cell label -> (top-k, threshold name) of the results' localization entries
@@ -74,9 +77,10 @@ def cell_values(results: dict) -> dict[tuple[str, str, str], float]:
 
 
 def spread(paths: Sequence[Path]) -> dict[str, dict[str, dict[str, dict]]]:
-    """{re-ranker: {device: {cell: {mean, min, max, std, ci95}}}} over the runs of `paths`
-    (ci95: the 95 % t interval of the mean), for the cells that every run has (runs with more
-    re-rankers add none)."""
+    """{re-ranker: {device: {cell: {mean, min, max, std, ci95, predict95}}}} over the runs of
+    `paths` (ci95: the 95 % t interval of the mean; predict95: the 95 % prediction interval of
+    one more run, cut to the values a percentage or a difference of two can take), for the
+    cells that every run has (runs with more re-rankers add none)."""
     if len(paths) < 2:
         raise UserError("Give at least two results.json files (one per seed).")
     runs = [cell_values(read_results(p)) for p in paths]
@@ -87,22 +91,42 @@ def spread(paths: Sequence[Path]) -> dict[str, dict[str, dict[str, dict]]]:
     out: dict = {}
     for name, device, cell in keys:
         values = np.array([run[(name, device, cell)] for run in runs])
+        lowest = -100.0 if name.endswith(MINUS_NONE) else 0.0
         out.setdefault(name, {}).setdefault(device, {})[cell] = {
             "mean": float(values.mean()), "min": float(values.min()), "max": float(values.max()),
-            "std": float(values.std(ddof=1)), "ci95": seed_interval(values).bounds}
+            "std": float(values.std(ddof=1)), "ci95": seed_interval(values).bounds,
+            "predict95": np.clip(prediction_interval(values).bounds, lowest, 100.0).tolist()}
     return out
 
 
 def format_spread(table: dict) -> str:
     """One line per re-ranker and device: `mean ±t [min, max]` per cell (±t: half the 95 % t
     interval of the mean); differences to `none` signed."""
+    return _cell_table(table, spread_cell)
+
+
+def format_prediction(table: dict) -> str:
+    """One line per re-ranker and device: the 95 % prediction interval `[low, high]` of each
+    cell; differences to `none` signed."""
+    return _cell_table(table, lambda stats, sign: prediction_cell(stats["predict95"], sign))
+
+
+def _cell_table(table: dict, cell_text: Callable[[dict, bool], str]) -> str:
+    """The table of `spread`, one line per re-ranker and device, each cell as `cell_text`
+    writes its statistics (signed in the rows of differences)."""
     cells = [*CELLS, *RETRIEVAL_CELLS]
     columns = [report.Column("re-ranker", 13, "<"), report.Column("device", 10, "<"),
                *(report.Column(c, len(c) + 2) for c in cells)]
-    rows = [[name, device, *(spread_cell(v, name.endswith(MINUS_NONE)) if v else "-"
+    rows = [[name, device, *(cell_text(v, name.endswith(MINUS_NONE)) if v else "-"
                              for v in (values.get(c) for c in cells))]
             for name, devices in table.items() for device, values in devices.items()]
     return report.format_table(report.fit_widths(columns, rows), rows)
+
+
+def prediction_cell(bounds: Sequence[float], sign: bool = False) -> str:
+    """`[low, high]` of a prediction interval, signed for differences."""
+    text = "{:+.1f}" if sign else "{:.1f}"
+    return f"[{text.format(bounds[0])}, {text.format(bounds[1])}]"
 
 
 def spread_cell(stats: dict, sign: bool = False) -> str:
@@ -111,13 +135,47 @@ def spread_cell(stats: dict, sign: bool = False) -> str:
     return f"{mean} [{stats['min']:.1f}, {stats['max']:.1f}]"
 
 
-def main(paths: Sequence[Path], output: Path | None = None) -> dict:
-    """Print the spread table of the runs; write it as JSON to `output` if given."""
-    output_file("--output", output, list(paths))
+def outside_prediction(table: dict, values: dict[tuple[str, str, str], float]
+                       ) -> tuple[int, list[tuple[str, str, str, float, list[float]]]]:
+    """How many cells of one run (`cell_values`) `table` has, and those of them outside their
+    95 % prediction interval: (re-ranker, device, cell, value, [low, high])."""
+    compared, outside = 0, []
+    for (name, device, cell), value in values.items():
+        stats = table.get(name, {}).get(device, {}).get(cell)
+        if stats is not None:
+            compared += 1
+            low, high = stats["predict95"]
+            if not low <= value <= high:
+                outside.append((name, device, cell, value, stats["predict95"]))
+    return compared, outside
+
+
+def format_comparison(path: Path, compared: int, outside: Sequence[tuple]) -> str:
+    """One line for a compared run, then one per cell outside its prediction interval."""
+    lines = [f"{path}: {compared - len(outside)} of {compared} cells inside their 95 % "
+             "prediction interval" + (", outside:" if outside else ".")]
+    lines += [f"  {name:<13} {device:<10} {cell:<14} {value:6.1f} not in "
+              f"{prediction_cell(bounds, name.endswith(MINUS_NONE))}"
+              for name, device, cell, value, bounds in outside]
+    return "\n".join(lines)
+
+
+def main(paths: Sequence[Path], output: Path | None = None, compare: Sequence[Path] = ()
+         ) -> dict:
+    """Print the spread table of the runs, and for each run of `compare` (e.g. the same
+    command on another machine) the cells outside their prediction interval; write the table
+    as JSON to `output` if given."""
+    output_file("--output", output, [*paths, *compare])
+    others = [cell_values(read_results(Path(p))) for p in compare]
     table = spread([Path(p) for p in paths])
     print(f"Mean ±t [min, max] over {len(paths)} runs ({', '.join(map(str, paths))}); ±t: half "
           "the 95 % t interval of the mean:")
     print(format_spread(table))
+    print("95 % prediction interval of one more run (another seed, or another machine's "
+          "kernels): [low, high]:")
+    print(format_prediction(table))
+    for path, values in zip(compare, others):
+        print(format_comparison(path, *outside_prediction(table, values)))
     if output is not None:
         report.write_json(output, table)
         logger.info("Wrote the spread to %s.", output)
@@ -155,10 +213,10 @@ def check_seeds(seeds: Sequence[int], main_argv: Sequence[str], flag: str = "--s
 
 
 def run_seeds(seeds: Sequence[int], main_argv: Sequence[str], output: Path | None = None,
-              flag: str = "--seed") -> dict:
+              flag: str = "--seed", compare: Sequence[Path] = ()) -> dict:
     """Run the main job once per seed of `flag` (`--seed`: scene, labels and RANSAC, or
     `--train_seed`) with the flags `main_argv` (in this process, into the same outputs), then
-    print and write the spread of their results.json."""
+    print and write the spread of their results.json (and compare the runs of `compare`)."""
     args = check_seeds(seeds, main_argv, flag)
     if output is None:
         scene = (Path(args.scene_dir).name if args.scene_dir is not None
@@ -168,11 +226,13 @@ def run_seeds(seeds: Sequence[int], main_argv: Sequence[str], output: Path | Non
         seeds_text = "-".join(map(str, seeds))
         output = args.outputs / "results" / f"spread-{scene}-{flag[2:]}s{seeds_text}.json"
     paths = [seed_json(args, s, flag) for s in seeds]
-    output_file("--output", output, [args.scene_dir, *paths])
+    output_file("--output", output, [args.scene_dir, *paths, *compare])
+    for path in compare:
+        read_results(Path(path))  # before the first run
     for seed, path in zip(seeds, paths):
         logger.info("Main job with %s %d into %s.", flag, seed, path)
         lamar_localize.main([*main_argv, flag, str(seed), "--json", str(path)])
-    return main(paths, output)
+    return main(paths, output, compare)
 
 
 @command
@@ -189,22 +249,25 @@ def cli(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--train_seeds", type=int, nargs="+",
                         help="run the main job once per training seed (its flags after --)")
     parser.add_argument("--output", type=Path, help="the spread as JSON")
+    parser.add_argument("--compare", type=Path, nargs="+", default=[],
+                        help="results.json of other runs (e.g. on another machine): print their "
+                        "cells outside the 95 %% prediction intervals")
     args = parser.parse_args(own)
     if args.seeds is not None and args.train_seeds is not None:
         parser.error("give either --seeds or --train_seeds")
     if args.train_seeds is not None:
         if args.results:
             parser.error("give either results.json files or --train_seeds, not both")
-        return run_seeds(args.train_seeds, main_argv, args.output, "--train_seed")
+        return run_seeds(args.train_seeds, main_argv, args.output, "--train_seed", args.compare)
     if args.seeds is None:
         if main_argv:
             parser.error("flags after -- are the main job's: give them with --seeds")
         if not args.results:
             parser.error("give the results.json of each run, or --seeds")
-        return main(args.results, args.output)
+        return main(args.results, args.output, args.compare)
     if args.results:
         parser.error("give either results.json files or --seeds, not both")
-    return run_seeds(args.seeds, main_argv, args.output)
+    return run_seeds(args.seeds, main_argv, args.output, compare=args.compare)
 
 
 if __name__ == "__main__":

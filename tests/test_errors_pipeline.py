@@ -110,6 +110,11 @@ CASES = [
          lambda g, t: ["--outputs", t / "bad-text"]),
     Case("json-is-a-folder", MODULE, lambda g, t: job(g, t, "--json", bad_file(t, "folder")),
          lambda g, t: ["--json", t / "bad-folder"]),
+    Case("json-is-the-outputs", MODULE, lambda g, t: job(g, t, "--json", t / "out"),
+         lambda g, t: ["--json", t / "out", "a folder the command writes into"]),
+    Case("json-is-above-the-outputs", MODULE,
+         lambda g, t: job(g, t, "--outputs", t / "x" / "out", "--json", t / "x"),
+         lambda g, t: ["--json", t / "x", "a folder the command writes into"]),
     *[Case(f"checkpoint-{kind}", MODULE,
            lambda g, t, kind=kind: job(g, t, "--checkpoint", bad_file(t, kind, g.checkpoint)),
            lambda g, t, kind=kind: ["--checkpoint", t / f"bad-{kind}.pt"])

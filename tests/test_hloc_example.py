@@ -8,6 +8,7 @@ import pytest
 
 from gcsa_hloc import features, hloc_export, pairs_from_gcsa
 from gcsa_hloc.capture import Capture
+from gcsa_hloc.environment import numeric_environment
 from gcsa_hloc.evaluate import POSE_THRESHOLDS, match_names, pose_errors
 from gcsa_hloc.io import pairs_to_retrieval, read_pairs, read_results
 from gcsa_hloc.model import read_checkpoint
@@ -108,6 +109,7 @@ def test_results_json_is_what_seed_spread_reads(run, tmp_path):
     dataset, outputs, report = run
     results = json.loads((outputs / "results.json").read_text())
     assert set(results["rerankers"]) == {"none", "gcsa"}
+    assert results["environment"] == numeric_environment()  # this process's
     for reranker in ("none", "gcsa"):
         loc = results["rerankers"][reranker]["localization"]
         assert set(loc) == set(report[reranker][1])

@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from gcsa_hloc.intervals import (DRAWS, bootstrap_means, mean_interval, paired_differences,
-                                 paired_interval, resample_counts, seed_interval, unit_codes)
+                                 paired_interval, prediction_interval, resample_counts,
+                                 seed_interval, unit_codes)
 
 
 def width(interval) -> float:
@@ -114,4 +115,24 @@ def test_seed_interval_is_students_t():
     assert width(seed_interval(many)) == pytest.approx(2 * 1.96 * many.std(ddof=1) / np.sqrt(40))
     assert width(seed_interval([1.0, 3.0])) == pytest.approx(2 * 12.706)  # sd sqrt(2), n 2
     one = seed_interval([7.0])
+    assert one.value == 7.0 and np.isnan(one.low) and np.isnan(one.high)
+
+
+def test_prediction_interval_holds_one_more_run():
+    """mean ± t sd sqrt(1 + 1/n): wider than the mean's by sqrt(n + 1), and over many trials it
+    holds one more draw of the same distribution 95 % of the time (the mean's interval far
+    less often)."""
+    values = [1.0, 2.0, 3.0, 4.0, 5.0]
+    iv = prediction_interval(values)
+    half = 2.776 * np.std(values, ddof=1) * np.sqrt(1 + 1 / 5)
+    assert iv.value == 3.0 and iv.low == pytest.approx(3 - half) and iv.high == pytest.approx(
+        3 + half)
+    assert width(iv) == pytest.approx(width(seed_interval(values)) * np.sqrt(6))
+    draws = np.random.default_rng(0).normal(10.0, 3.0, size=(4000, 6))
+    held = [prediction_interval(d[:5]).low <= d[5] <= prediction_interval(d[:5]).high
+            for d in draws]
+    of_mean = [seed_interval(d[:5]).low <= d[5] <= seed_interval(d[:5]).high for d in draws]
+    assert 0.935 < np.mean(held) < 0.965
+    assert np.mean(of_mean) < 0.7
+    one = prediction_interval([7.0])
     assert one.value == 7.0 and np.isnan(one.low) and np.isnan(one.high)

@@ -10,6 +10,7 @@ import sys
 import h5py
 import numpy as np
 import pytest
+import torch
 
 from gcsa_hloc import synthetic
 from gcsa_hloc.capture import Capture
@@ -48,6 +49,8 @@ def test_step_times_are_written_beside_the_results(run):
     assert set(network) == {"local features", "map matching", "query matching"}
     for step, value in network.items():
         assert 0 < value <= seconds[step], step
+    assert timings["environment"]["torch"] == torch.__version__
+    assert timings["environment"]["torch_cpu_kernels"] == torch.backends.cpu.get_cpu_capability()
 
 
 def test_json_schema(run):

@@ -33,6 +33,7 @@ def test_mean_range_and_interval_over_runs(tmp_path, capsys):
     top1 = table["gcsa"]["phone"]["top1 5°/1m"]
     half = 4.303 * np.std([70.0, 71.7, 65.0], ddof=1) / np.sqrt(3)  # t, 2 degrees of freedom
     assert top1.pop("ci95") == pytest.approx([68.9 - half, 68.9 + half])
+    top1.pop("predict95")
     assert top1 == pytest.approx({"mean": 68.9, "min": 65.0, "max": 71.7,
                                   "std": np.std([70.0, 71.7, 65.0], ddof=1)})
     assert table["gcsa"]["phone"]["mAP@10"]["ci95"] == pytest.approx([53 - 4.303 * 3 / np.sqrt(3),
@@ -42,7 +43,51 @@ def test_mean_range_and_interval_over_runs(tmp_path, capsys):
     assert f"68.9 ±{half:.1f} [65.0, 71.7]" in capsys.readouterr().out
     on_disk = json.loads((tmp_path / "spread.json").read_text())
     assert on_disk["gcsa"]["phone"]["mAP@10"] == table["gcsa"]["phone"]["mAP@10"]
-    assert set(on_disk["gcsa"]["phone"]["top1 5°/1m"]) == {"mean", "min", "max", "std", "ci95"}
+    assert set(on_disk["gcsa"]["phone"]["top1 5°/1m"]) == {"mean", "min", "max", "std", "ci95",
+                                                          "predict95"}
+
+
+def test_prediction_intervals_and_another_run_compared(tmp_path, capsys):
+    """Each cell's 95 % prediction interval (cut to what a percentage can be), printed as a
+    second table; --compare names a run's cells outside it."""
+    paths = [results(tmp_path / f"{i}.json", top1, 50.0 + i, none=20.0 + i)
+             for i, top1 in enumerate([60.0, 95.0, 65.0])]
+    table = seed_spread.main(paths)
+    assert table["gcsa"]["phone"]["top1 5°/1m"]["predict95"] == [0.0, 100.0]  # cut
+    half = 4.303 * 1.0 * np.sqrt(1 + 1 / 3)  # t, sd 1, n 3
+    assert table["gcsa"]["phone"]["mAP@10"]["predict95"] == pytest.approx([51 - half, 51 + half])
+    assert table["gcsa - none"]["phone"]["mAP@10"]["predict95"] == pytest.approx(
+        [31 - half, 31 + half])  # none's mAP@10 is 20 in every run
+    out = capsys.readouterr().out
+    assert "95 % prediction interval of one more run" in out
+    assert f"[{51 - half:.1f}, {51 + half:.1f}]" in out
+    assert f"[+{31 - half:.1f}, +{31 + half:.1f}]" in out
+    mine = results(tmp_path / "mine.json", 70.0, 60.0, none=21.0)  # mAP@10 above the others
+    seed_spread.cli([*map(str, paths), "--compare", str(mine)])
+    out = capsys.readouterr().out.splitlines()
+    first = out.index(next(line for line in out if line.startswith(str(mine))))
+    cells = len(seed_spread.cell_values(json.loads(mine.read_text())))
+    outside = [line.split()[:-2] for line in out[first + 1:]]
+    assert out[first] == (f"{mine}: {cells - 4} of {cells} cells inside their 95 % prediction "
+                          "interval, outside:")
+    assert sorted(outside) == sorted([  # gcsa's phone and pooled mAP@10, and both differences
+        ["gcsa", "phone", "mAP@10", "60.0", "not", "in"],
+        ["gcsa", "all", "mAP@10", "60.0", "not", "in"],
+        ["gcsa", "-", "none", "phone", "mAP@10", "40.0", "not", "in"],
+        ["gcsa", "-", "none", "all", "mAP@10", "40.0", "not", "in"]])
+    same = seed_spread.outside_prediction(table, seed_spread.cell_values(
+        json.loads(paths[1].read_text())))
+    assert same == (cells, [])
+
+
+def test_a_run_to_compare_is_read_before_any_run(tmp_path, fake_main_job):
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    with pytest.raises(SystemExit) as exit_info:
+        seed_spread.cli(["--seeds", "0", "1", "--compare", str(bad), "--", "--outputs",
+                         str(tmp_path / "out")])
+    assert "bad.json is not the results.json" in str(exit_info.value)
+    assert fake_main_job == []
 
 
 def test_differences_to_none_are_paired_by_run(tmp_path):
