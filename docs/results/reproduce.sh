@@ -5,15 +5,17 @@
 #   bash docs/results/reproduce.sh 2>&1 | tee docs/results/reproduce.log
 #
 # docs/results/reproduce.log is the log behind the README's figures. Steps already in the
-# outputs folder ($OUTPUTS, default outputs/) are reused; from an empty one this takes about
+# outputs folder ($OUTPUTS, default outputs/) are reused; from an empty one this takes 60 to
 # 110 minutes on 2 CPU cores (each scene seed's features and LightGlue matching dominate).
 set -euo pipefail
+# 2 torch threads and AVX2 kernels, as on the machine behind the log: the same log on any
+# x86-64 processor with AVX2 or AVX-512 (docs/reproducing.md)
+. "$(dirname "$0")/kernels-avx2.sh"
 OUT=${OUTPUTS:-outputs}
 TIMEFORMAT="wall time: %1R s"
 run() { echo; echo "\$ $*"; time "$@"; }
-echo "reproduce.sh on $(hostname), $(date -u +%Y-%m-%dT%H:%MZ), $(nproc) cores, torch CPU" \
-     "kernels $(python -c 'import torch; print(torch.backends.cpu.get_cpu_capability())')," \
-     "commit $(git rev-parse --short HEAD 2>/dev/null || echo '?')"
+echo "reproduce.sh on $(hostname), $(date -u +%Y-%m-%dT%H:%MZ), $(nproc) cores," \
+     "commit $(git rev-parse --short HEAD 2>/dev/null || echo '?'); $(python -m gcsa_hloc.environment)"
 MAIN=(--outputs "$OUT" --reranker none gcsa --no_pictures)
 
 # 1. The headline: the main job on 5 scene seeds (each its own scene, labels, RANSAC).
@@ -34,6 +36,9 @@ ATEN_CPU_CAPABILITY=default run python -m pipelines.lamar_localize --outputs "$O
     --reranker none gcsa --no_pictures
 ATEN_CPU_CAPABILITY=default run python -m pipelines.lamar_localize --outputs "$OUT-aten-default" \
     --reranker none gcsa --no_pictures --scene_dir "$scene"
+#    Where the default scene's run lands against step 1's prediction intervals:
+run python -m pipelines.seed_spread "$OUT"/results/synthetic-default-seed{0,1,2,3,4}/results.json \
+    --compare "$OUT-aten-default/results/synthetic-default-seed0/results.json"
 
 # 5. The hloc drop-in (pipelines.hloc_example: GCSA trained on the reference model alone, no
 #    radio) on the hloc exports of step 1's five scenes, and on step 3's scene over 5 training
