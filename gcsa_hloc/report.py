@@ -218,3 +218,37 @@ def plot_recall_curves(path: Path, errors: dict, max_translation: float = 5.0) -
             ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     _write_png(fig, path, 110)
+
+
+def plot_spread(path: Path, table: Mapping[str, Mapping[str, Mapping[str, Mapping]]],
+                cells: Sequence[str]) -> None:
+    """PNG of a spread over runs (`pipelines.seed_spread`), one panel per device: per method
+    and cell, the mean with its 95 % interval (thick) and the 95 % prediction interval of one
+    more run (thin). `table[method][device][cell]` holds mean, ci95 and predict95."""
+    devices = list(dict.fromkeys(d for per in table.values() for d in per))  # the table's order
+    fig = Figure(figsize=(11, 3.2 * len(devices)))
+    axes = fig.subplots(len(devices), 1, squeeze=False)[:, 0]
+    width = 0.8 / max(len(table), 1)
+    for ax, device in zip(axes, devices):
+        for i, (name, per) in enumerate(table.items()):
+            stats = per.get(device, {})
+            shown = [k for k, cell in enumerate(cells) if cell in stats]
+            if not shown:
+                continue
+            x = np.array(shown) + (i - (len(table) - 1) / 2) * width
+            values = [stats[cells[k]] for k in shown]
+            mean = np.array([v["mean"] for v in values])
+            ci, pi = (np.array([v[key] for v in values]).T for key in ("ci95", "predict95"))
+            ax.errorbar(x, mean, yerr=[mean - pi[0], pi[1] - mean], fmt="none", elinewidth=1,
+                        capsize=2, color=f"C{i}")
+            ax.errorbar(x, mean, yerr=[mean - ci[0], ci[1] - mean], fmt="o", markersize=4,
+                        elinewidth=4, color=f"C{i}", label=name)
+        ax.set_xticks(np.arange(len(cells)), cells)
+        ax.set_ylabel("%")
+        ax.set_title(f"{device}: mean, its 95 % interval (thick), one more run's (thin)",
+                     fontsize="small")
+        ax.axhline(0, color="black", linewidth=0.5)
+        ax.grid(axis="y", alpha=0.3)
+        ax.legend(fontsize="small", loc="best")
+    fig.tight_layout()
+    _write_png(fig, path, 110)

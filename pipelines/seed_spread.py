@@ -23,7 +23,8 @@ runs), and the same for each re-ranker's difference to `none` run by run (rows `
 paired by run); then the 95 % prediction interval of each cell, where one more run of the same
 kind (another seed, or the same command on another machine) is expected to land, and with
 `--compare RUN.json ...` the cells of other runs outside it. `--output` writes the table as JSON
-(with `--seeds` by default into `--outputs`).
+(with `--seeds` by default into `--outputs`) and beside it a PNG of every cell's mean and
+intervals.
 """
 from __future__ import annotations
 
@@ -178,7 +179,9 @@ def main(paths: Sequence[Path], output: Path | None = None, compare: Sequence[Pa
         print(format_comparison(path, *outside_prediction(table, values)))
     if output is not None:
         report.write_json(output, table)
-        logger.info("Wrote the spread to %s.", output)
+        report.plot_spread(output.with_suffix(".png"), table, [*CELLS, *RETRIEVAL_CELLS])
+        logger.info("Wrote the spread to %s and its picture to %s.", output,
+                    output.with_suffix(".png"))
     return table
 
 

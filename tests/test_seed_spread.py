@@ -41,6 +41,8 @@ def test_mean_range_and_interval_over_runs(tmp_path, capsys):
     assert set(table["gcsa"]["phone"]) == {*seed_spread.CELLS, "mAP@10", "R@10"}
     assert table["gcsa"]["all"]["R@10"]["ci95"] == [80.0, 80.0]
     assert f"68.9 ±{half:.1f} [65.0, 71.7]" in capsys.readouterr().out
+    picture = (tmp_path / "spread.png").read_bytes()  # every cell's mean and intervals
+    assert picture.startswith(b"\x89PNG") and len(picture) > 10_000
     on_disk = json.loads((tmp_path / "spread.json").read_text())
     assert on_disk["gcsa"]["phone"]["mAP@10"] == table["gcsa"]["phone"]["mAP@10"]
     assert set(on_disk["gcsa"]["phone"]["top1 5°/1m"]) == {"mean", "min", "max", "std", "ci95",
