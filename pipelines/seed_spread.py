@@ -161,12 +161,26 @@ def format_comparison(path: Path, compared: int, outside: Sequence[tuple]) -> st
     return "\n".join(lines)
 
 
+def check_output(output: Path | None, inputs: Sequence[Path | str | None]) -> Path | None:
+    """Refuse an `--output` (or the picture beside it) that is a folder or an input, or whose
+    picture would replace the JSON itself; the picture's path."""
+    if output is None:
+        return None
+    picture = Path(output).with_suffix(".png")
+    if picture == Path(output):
+        raise UserError(f"--output: {output} would be overwritten by its picture; give the "
+                        "JSON's path (e.g. spread.json), the picture goes beside it as .png.")
+    output_file("--output", output, inputs)
+    output_file("--output", picture, inputs)
+    return picture
+
+
 def main(paths: Sequence[Path], output: Path | None = None, compare: Sequence[Path] = ()
          ) -> dict:
     """Print the spread table of the runs, and for each run of `compare` (e.g. the same
     command on another machine) the cells outside their prediction interval; write the table
     as JSON to `output` if given."""
-    output_file("--output", output, [*paths, *compare])
+    picture = check_output(output, [*paths, *compare])
     others = [cell_values(read_results(Path(p))) for p in compare]
     table = spread([Path(p) for p in paths])
     print(f"Mean ±t [min, max] over {len(paths)} runs ({', '.join(map(str, paths))}); ±t: half "
@@ -179,9 +193,8 @@ def main(paths: Sequence[Path], output: Path | None = None, compare: Sequence[Pa
         print(format_comparison(path, *outside_prediction(table, values)))
     if output is not None:
         report.write_json(output, table)
-        report.plot_spread(output.with_suffix(".png"), table, [*CELLS, *RETRIEVAL_CELLS])
-        logger.info("Wrote the spread to %s and its picture to %s.", output,
-                    output.with_suffix(".png"))
+        report.plot_spread(picture, table, [*CELLS, *RETRIEVAL_CELLS])
+        logger.info("Wrote the spread to %s and its picture to %s.", output, picture)
     return table
 
 
@@ -229,7 +242,7 @@ def run_seeds(seeds: Sequence[int], main_argv: Sequence[str], output: Path | Non
         seeds_text = "-".join(map(str, seeds))
         output = args.outputs / "results" / f"spread-{scene}-{flag[2:]}s{seeds_text}.json"
     paths = [seed_json(args, s, flag) for s in seeds]
-    output_file("--output", output, [args.scene_dir, *paths, *compare])
+    check_output(output, [args.scene_dir, *paths, *compare])
     for path in compare:
         read_results(Path(path))  # before the first run
     for seed, path in zip(seeds, paths):
