@@ -112,10 +112,31 @@ def seed_interval(values: np.ndarray) -> Interval:
     n = len(values)
     if n < 2:
         return Interval(float(values.mean()) if n else float("nan"), float("nan"), float("nan"))
-    t = T975[n - 2] if n - 1 <= len(T975) else Z975
-    half = float(t * values.std(ddof=1) / np.sqrt(n))
+    half = float(t975(n - 1) * values.std(ddof=1) / np.sqrt(n))
     mean = float(values.mean())
     return Interval(mean, mean - half, mean + half)
+
+
+def t975(dof: float) -> float:
+    """Student t 97.5 % quantile for `dof` degrees of freedom, rounded down to a whole number
+    (the wider interval; at least 1)."""
+    whole = max(int(np.floor(dof)), 1)
+    return float(T975[whole - 1]) if whole <= len(T975) else Z975
+
+
+def difference_interval(a: np.ndarray, b: np.ndarray) -> Interval:
+    """mean(a) - mean(b) of two independent sets of runs (e.g. two training confs over their
+    own seeds) with Welch's 95 % t interval; NaN bounds with fewer than two runs in either."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    value = float(a.mean() - b.mean()) if len(a) and len(b) else float("nan")
+    if len(a) < 2 or len(b) < 2:
+        return Interval(value, float("nan"), float("nan"))
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    if va + vb == 0:
+        return Interval(value, value, value)
+    dof = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))  # Welch-Satterthwaite
+    half = t975(dof) * float(np.sqrt(va + vb))
+    return Interval(value, value - half, value + half)
 
 
 def prediction_interval(values: np.ndarray) -> Interval:

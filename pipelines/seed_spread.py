@@ -22,9 +22,11 @@ thresholds, of mAP@10 and of R@10 (±t: half the 95 % Student t interval of the 
 runs), and the same for each re-ranker's difference to `none` run by run (rows `<name> - none`,
 paired by run); then the 95 % prediction interval of each cell, where one more run of the same
 kind (another seed, or the same command on another machine) is expected to land, and with
-`--compare RUN.json ...` the cells of other runs outside it. `--output` writes the table as JSON
-(with `--seeds` by default into `--outputs`) and beside it a PNG of every cell's mean and
-intervals.
+`--compare RUN.json ...` the cells of other runs outside it. With `--baseline RESULTS.json ...`
+(the runs of another conf, e.g. the training before a change, over its own seeds) it also prints
+each cell's mean minus the baseline's mean with Welch's 95 % t interval, and the cells more than
+`--margin` points below the baseline's mean. `--output` writes the table as JSON (with `--seeds`
+by default into `--outputs`) and beside it a PNG of every cell's mean and intervals.
 """
 from __future__ import annotations
 
@@ -36,9 +38,10 @@ from typing import Callable, Sequence
 import numpy as np
 
 from gcsa_hloc import logger, report
-from gcsa_hloc.errors import FormatError, UserError, command, existing_file, output_file, positive
+from gcsa_hloc.errors import (FormatError, UserError, command, existing_file, finite_float,
+                              output_file, positive)
 from gcsa_hloc.evaluate import POSE_THRESHOLDS
-from gcsa_hloc.intervals import prediction_interval, seed_interval
+from gcsa_hloc.intervals import difference_interval, prediction_interval, seed_interval
 from pipelines import lamar_localize
 
 # cell label -> (top-k, threshold name) of the results' localization entries
@@ -98,6 +101,67 @@ def spread(paths: Sequence[Path]) -> dict[str, dict[str, dict[str, dict]]]:
             "std": float(values.std(ddof=1)), "ci95": seed_interval(values).bounds,
             "predict95": np.clip(prediction_interval(values).bounds, lowest, 100.0).tolist()}
     return out
+
+
+def check_baseline(paths: Sequence[Path], baseline: Sequence[Path]) -> None:
+    """Refuse a `--baseline` of fewer than two runs, one that is a run of the spread itself, or
+    a file that is not a results.json (before any run)."""
+    if not baseline:
+        return
+    if len(baseline) < 2:
+        raise UserError("--baseline: give at least two results.json files (one per seed).")
+    shared = sorted(set(map(Path, paths)) & set(map(Path, baseline)))
+    if shared:
+        raise UserError(f"--baseline: {shared[0]} is also one of the runs of the spread.")
+    for path in baseline:
+        read_results(Path(path))
+
+
+def add_baseline(table: dict, paths: Sequence[Path], baseline: Sequence[Path]) -> None:
+    """Add to each cell of `table` (the spread of `paths`) that the runs of `baseline` share
+    the baseline's mean and `difference`: mean - baseline mean with Welch's 95 % t interval
+    (`difference_ci95`), the two sets of runs independent (their own seeds)."""
+    check_baseline(paths, baseline)
+    runs, base = ([cell_values(read_results(Path(p))) for p in ps] for ps in (paths, baseline))
+    for name, devices in table.items():
+        for device, cells in devices.items():
+            for cell, stats in cells.items():
+                key = (name, device, cell)
+                if all(key in run for run in base):
+                    diff = difference_interval([run[key] for run in runs],
+                                               [run[key] for run in base])
+                    stats.update(baseline_mean=float(np.mean([run[key] for run in base])),
+                                 difference=diff.value, difference_ci95=diff.bounds)
+
+
+def below_baseline(table: dict, margin: float) -> tuple[int, list[tuple[str, str, str, dict]]]:
+    """How many cells of the re-rankers (not their differences to `none`) have a baseline, and
+    those whose mean is more than `margin` points below the baseline's mean."""
+    compared, below = 0, []
+    for name, devices in table.items():
+        for device, cells in devices.items():
+            for cell, stats in cells.items():
+                if "difference" in stats and not name.endswith(MINUS_NONE):
+                    compared += 1
+                    if stats["difference"] < -margin:
+                        below.append((name, device, cell, stats))
+    return compared, below
+
+
+def format_baseline(table: dict, baseline: Sequence[Path], margin: float) -> str:
+    """The table of each cell's mean minus the baseline's ±Welch t, then the cells more than
+    `margin` below the baseline's mean."""
+    compared, below = below_baseline(table, margin)
+    lines = [f"Mean minus the mean of the baseline's {len(baseline)} runs "
+             f"({', '.join(map(str, baseline))}) ±t: half Welch's 95 % t interval:",
+             _cell_table(table, lambda stats, sign: report.with_interval(
+                 stats["difference"], stats["difference_ci95"], True)
+                 if "difference" in stats else "-"),
+             f"{compared - len(below)} of {compared} cells at least the baseline's mean "
+             f"- {margin:g}" + (", below it:" if below else ".")]
+    lines += [f"  {name:<13} {device:<10} {cell:<14} {stats['mean']:6.1f} against "
+              f"{stats['baseline_mean']:.1f}" for name, device, cell, stats in below]
+    return "\n".join(lines)
 
 
 def format_spread(table: dict) -> str:
@@ -175,14 +239,17 @@ def check_output(output: Path | None, inputs: Sequence[Path | str | None]) -> Pa
     return picture
 
 
-def main(paths: Sequence[Path], output: Path | None = None, compare: Sequence[Path] = ()
-         ) -> dict:
-    """Print the spread table of the runs, and for each run of `compare` (e.g. the same
-    command on another machine) the cells outside their prediction interval; write the table
-    as JSON to `output` if given."""
-    picture = check_output(output, [*paths, *compare])
+def main(paths: Sequence[Path], output: Path | None = None, compare: Sequence[Path] = (),
+         baseline: Sequence[Path] = (), margin: float = 1.0) -> dict:
+    """Print the spread table of the runs, for each run of `compare` (e.g. the same command on
+    another machine) the cells outside their prediction interval, and with `baseline` (the runs
+    of another conf) each cell's difference to its mean; write the table as JSON to `output`
+    if given."""
+    picture = check_output(output, [*paths, *compare, *baseline])
     others = [cell_values(read_results(Path(p))) for p in compare]
     table = spread([Path(p) for p in paths])
+    if baseline:
+        add_baseline(table, paths, baseline)
     print(f"Mean ±t [min, max] over {len(paths)} runs ({', '.join(map(str, paths))}); ±t: half "
           "the 95 % t interval of the mean:")
     print(format_spread(table))
@@ -191,6 +258,8 @@ def main(paths: Sequence[Path], output: Path | None = None, compare: Sequence[Pa
     print(format_prediction(table))
     for path, values in zip(compare, others):
         print(format_comparison(path, *outside_prediction(table, values)))
+    if baseline:
+        print(format_baseline(table, baseline, margin))
     if output is not None:
         report.write_json(output, table)
         report.plot_spread(picture, table, [*CELLS, *RETRIEVAL_CELLS])
@@ -229,10 +298,12 @@ def check_seeds(seeds: Sequence[int], main_argv: Sequence[str], flag: str = "--s
 
 
 def run_seeds(seeds: Sequence[int], main_argv: Sequence[str], output: Path | None = None,
-              flag: str = "--seed", compare: Sequence[Path] = ()) -> dict:
+              flag: str = "--seed", compare: Sequence[Path] = (), baseline: Sequence[Path] = (),
+              margin: float = 1.0) -> dict:
     """Run the main job once per seed of `flag` (`--seed`: scene, labels and RANSAC, or
     `--train_seed`) with the flags `main_argv` (in this process, into the same outputs), then
-    print and write the spread of their results.json (and compare the runs of `compare`)."""
+    print and write the spread of their results.json (and compare the runs of `compare`, and
+    the spread with the runs of `baseline`)."""
     args = check_seeds(seeds, main_argv, flag)
     if output is None:
         scene = (Path(args.scene_dir).name if args.scene_dir is not None
@@ -242,13 +313,14 @@ def run_seeds(seeds: Sequence[int], main_argv: Sequence[str], output: Path | Non
         seeds_text = "-".join(map(str, seeds))
         output = args.outputs / "results" / f"spread-{scene}-{flag[2:]}s{seeds_text}.json"
     paths = [seed_json(args, s, flag) for s in seeds]
-    check_output(output, [args.scene_dir, *paths, *compare])
+    check_output(output, [args.scene_dir, *paths, *compare, *baseline])
     for path in compare:
         read_results(Path(path))  # before the first run
+    check_baseline(paths, baseline)
     for seed, path in zip(seeds, paths):
         logger.info("Main job with %s %d into %s.", flag, seed, path)
         lamar_localize.main([*main_argv, flag, str(seed), "--json", str(path)])
-    return main(paths, output, compare)
+    return main(paths, output, compare, baseline, margin)
 
 
 @command
@@ -268,22 +340,32 @@ def cli(argv: Sequence[str] | None = None) -> dict:
     parser.add_argument("--compare", type=Path, nargs="+", default=[],
                         help="results.json of other runs (e.g. on another machine): print their "
                         "cells outside the 95 %% prediction intervals")
+    parser.add_argument("--baseline", type=Path, nargs="+", default=[],
+                        help="results.json of the runs of another conf (e.g. the training before "
+                        "a change, its own seeds): print each cell's mean minus theirs with "
+                        "Welch's 95 %% interval")
+    parser.add_argument("--margin", type=finite_float, default=1.0,
+                        help="with --baseline, list the cells whose mean is more than this many "
+                        "points below the baseline's (default 1)")
     args = parser.parse_args(own)
+    positive("--margin", args.margin, zero=True)
     if args.seeds is not None and args.train_seeds is not None:
         parser.error("give either --seeds or --train_seeds")
     if args.train_seeds is not None:
         if args.results:
             parser.error("give either results.json files or --train_seeds, not both")
-        return run_seeds(args.train_seeds, main_argv, args.output, "--train_seed", args.compare)
+        return run_seeds(args.train_seeds, main_argv, args.output, "--train_seed", args.compare,
+                         args.baseline, args.margin)
     if args.seeds is None:
         if main_argv:
             parser.error("flags after -- are the main job's: give them with --seeds")
         if not args.results:
             parser.error("give the results.json of each run, or --seeds")
-        return main(args.results, args.output, args.compare)
+        return main(args.results, args.output, args.compare, args.baseline, args.margin)
     if args.results:
         parser.error("give either results.json files or --seeds, not both")
-    return run_seeds(args.seeds, main_argv, args.output, compare=args.compare)
+    return run_seeds(args.seeds, main_argv, args.output, compare=args.compare,
+                     baseline=args.baseline, margin=args.margin)
 
 
 if __name__ == "__main__":

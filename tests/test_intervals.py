@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from gcsa_hloc.intervals import (DRAWS, bootstrap_means, mean_interval, paired_differences,
-                                 paired_interval, prediction_interval, resample_counts,
-                                 seed_interval, unit_codes)
+from gcsa_hloc.intervals import (DRAWS, bootstrap_means, difference_interval, mean_interval,
+                                 paired_differences, paired_interval, prediction_interval,
+                                 resample_counts, seed_interval, unit_codes)
 
 
 def width(interval) -> float:
@@ -136,3 +136,25 @@ def test_prediction_interval_holds_one_more_run():
     assert np.mean(of_mean) < 0.7
     one = prediction_interval([7.0])
     assert one.value == 7.0 and np.isnan(one.low) and np.isnan(one.high)
+
+
+def test_difference_interval_is_welchs():
+    """mean(a) - mean(b) of two independent sets of runs: Welch's t interval, whose degrees of
+    freedom fall to those of the noisier set when its variance dominates; over many trials of
+    equal means it holds 0 95 % of the time, also when one set is 4 times as noisy."""
+    a, b = [1.0, 2.0, 3.0, 4.0, 5.0], [2.0, 4.0, 6.0, 8.0, 10.0]
+    iv = difference_interval(a, b)
+    va, vb = 2.5 / 5, 10.0 / 5
+    dof = (va + vb) ** 2 / (va ** 2 / 4 + vb ** 2 / 4)  # 5.88: t of 5 degrees of freedom
+    assert 5 < dof < 6
+    assert iv.value == -3.0 and width(iv) == pytest.approx(2 * 2.571 * np.sqrt(va + vb))
+    same = difference_interval([1.0, 3.0, 5.0], [0.0, 2.0, 4.0])  # equal variances: 2n - 2
+    assert width(same) == pytest.approx(2 * 2.776 * np.sqrt(2 * 4.0 / 3))
+    rng = np.random.default_rng(1)
+    quiet, noisy = rng.normal(5.0, 1.0, size=(4000, 5)), rng.normal(5.0, 4.0, size=(4000, 5))
+    held = [difference_interval(q, n).low <= 0 <= difference_interval(q, n).high
+            for q, n in zip(quiet, noisy)]
+    assert 0.935 < np.mean(held) < 0.975  # Welch's is slightly conservative
+    assert difference_interval([2.0, 2.0], [1.0, 1.0]).bounds == [1.0, 1.0]
+    one = difference_interval([7.0], [1.0, 2.0])
+    assert one.value == 5.5 and np.isnan(one.low) and np.isnan(one.high)

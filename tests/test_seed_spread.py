@@ -114,6 +114,57 @@ def test_runs_without_a_common_cell_are_refused(tmp_path):
         seed_spread.main([a, b])
 
 
+def test_a_baseline_gives_each_cell_its_difference_with_welchs_interval(tmp_path, capsys):
+    """--baseline (the runs of another conf over its own seeds): each cell's mean minus the
+    baseline's with Welch's t interval, and the cells more than --margin below its mean."""
+    new = [results(tmp_path / f"n{i}.json", top1, 60.0 + i, none=20.0)
+           for i, top1 in enumerate([70.0, 72.0, 68.0, 71.0, 69.0])]
+    old = [results(tmp_path / f"o{i}.json", top1, 55.0 + 2 * i, none=20.0)
+           for i, top1 in enumerate([75.0, 71.0, 80.0, 66.0, 73.0])]
+    table = seed_spread.cli([*map(str, new), "--baseline", *map(str, old),
+                             "--output", str(tmp_path / "spread.json")])
+    top1 = table["gcsa"]["phone"]["top1 5°/1m"]
+    a, b = np.array([70.0, 72.0, 68.0, 71.0, 69.0]), np.array([75.0, 71.0, 80.0, 66.0, 73.0])
+    va, vb = a.var(ddof=1) / 5, b.var(ddof=1) / 5
+    dof = (va + vb) ** 2 / (va ** 2 / 4 + vb ** 2 / 4)  # 4.5: t of 4 degrees of freedom
+    assert 4 < dof < 5
+    half = 2.776 * np.sqrt(va + vb)
+    assert top1["baseline_mean"] == pytest.approx(73.0)
+    assert top1["difference"] == pytest.approx(-3.0)
+    assert top1["difference_ci95"] == pytest.approx([-3.0 - half, -3.0 + half])
+    assert table["none"]["phone"]["top1 5°/1m"]["difference_ci95"] == [0.0, 0.0]  # no spread
+    out = capsys.readouterr().out
+    assert f"-3.0 ±{half:.1f}" in out
+    lines = out.splitlines()
+    below = lines[next(i for i, line in enumerate(lines) if "at least the baseline" in line):]
+    # of gcsa's 8 and none's 8 cells, gcsa's top1 (-3.0) and its half at (1°, 10 cm) (-1.5)
+    assert below[0].startswith("14 of 16 cells") and below[0].endswith("below it:")
+    assert [line.split()[:3] for line in below[1:3]] == [["gcsa", "phone", "top1"]] * 2
+    assert "70.0 against 73.0" in below[1]
+    on_disk = json.loads((tmp_path / "spread.json").read_text())
+    assert on_disk["gcsa"]["phone"]["mAP@10"]["difference"] == pytest.approx(62.0 - 59.0)
+    seed_spread.cli([*map(str, new), "--baseline", *map(str, old), "--margin", "4"])
+    assert "16 of 16 cells at least the baseline's mean - 4." in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("which, message", [
+    ("one", "at least two results.json"), ("same", "is also one of the runs"),
+    ("bad", "is not the results.json")])
+def test_a_baseline_is_checked_before_any_run(tmp_path, fake_main_job, which, message):
+    out = tmp_path / "out"
+    mine = out / "results" / "synthetic-default-seed0" / "train-seed0" / "results.json"
+    bad = tmp_path / "bad.json"
+    bad.write_text("{}")
+    other = results(tmp_path / "o.json", 70.0, 50.0)
+    baseline = {"one": [other], "same": [other, mine], "bad": [other, bad]}[which]
+    with pytest.raises(SystemExit) as exit_info:
+        seed_spread.cli(["--train_seeds", "0", "1", "--baseline", *map(str, baseline), "--",
+                         "--outputs", str(out)])
+    assert str(exit_info.value).startswith("error: --baseline" if which != "bad" else "error: ")
+    assert message in str(exit_info.value)
+    assert fake_main_job == []
+
+
 @pytest.fixture
 def fake_main_job(monkeypatch):
     """The main job replaced by one that writes a results.json to its --json (top-1 70 + seed);

@@ -21,14 +21,23 @@ MAIN=(--outputs "$OUT" --reranker none gcsa --no_pictures)
 # 1. The headline: the main job on 5 scene seeds (each its own scene, labels, RANSAC).
 run python -m pipelines.seed_spread --seeds 0 1 2 3 4 -- "${MAIN[@]}"
 
-# 2. Training stability: the default scene (seed 0), 5 training seeds, all else shared.
-run python -m pipelines.seed_spread --train_seeds 0 1 2 3 4 -- "${MAIN[@]}"
+# 2. Training stability: the default scene (seed 0), 5 training seeds, all else shared; first
+#    the training before the ensemble (--train_conf cpu_single) as the baseline of its means.
+spread_of_conf() {  # $1 scene name, $2 train conf, then the main job's extra flags
+    local name=$1 conf=$2; shift 2
+    run python -m pipelines.seed_spread --train_seeds 0 1 2 3 4 \
+        --output "$OUT/results/spread-$name-$conf-train_seeds0-1-2-3-4.json" -- "${MAIN[@]}" \
+        --train_conf "$conf" --json "$OUT/results/$name/$conf-train{seed}/results.json" "$@"
+    run python -m pipelines.seed_spread --train_seeds 0 1 2 3 4 \
+        --baseline "$OUT/results/$name/$conf"-train{0,1,2,3,4}/results.json -- "${MAIN[@]}" "$@"
+}
+spread_of_conf synthetic-default-seed0 cpu_single
 
 # 3. The same on a scene the defaults were not tuned on: another seed and 4 floors.
 scene=$OUT/scenes/synth-seed1-floors4
 [ -d "$scene/sessions" ] || run python -m gcsa_hloc.synthetic --output "$scene" \
     --preset default --seed 1 --floors 4
-run python -m pipelines.seed_spread --train_seeds 0 1 2 3 4 -- "${MAIN[@]}" --scene_dir "$scene"
+spread_of_conf "$(basename "$scene")" cpu_single --scene_dir "$scene"
 
 # 4. Another processor's kernels: torch's portable CPU code instead of AVX2 changes local
 #    features and everything after them (own outputs folder: the cache cannot tell).
