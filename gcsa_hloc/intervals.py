@@ -139,6 +139,23 @@ def difference_interval(a: np.ndarray, b: np.ndarray) -> Interval:
     return Interval(value, value - half, value + half)
 
 
+def lowest_difference_if_equal(a: np.ndarray, b: np.ndarray, draws: int = 20_000, seed: int = 0
+                               ) -> np.ndarray:
+    """(draws,) lowest over cells of mean(a) - mean(b), were the two sets of runs (runs, cells)
+    drawn with equal means: normal with each set's covariance over its runs, so the cells'
+    correlation is kept. Says how far below the other conf the worst of many cells falls by
+    chance alone (with 5 runs a few points), i.e. what a test "every cell at least the other's
+    mean - margin" can tell apart."""
+    a, b = np.atleast_2d(np.asarray(a, np.float64)), np.atleast_2d(np.asarray(b, np.float64))
+    if len(a) < 2 or len(b) < 2 or a.shape[1] != b.shape[1]:
+        raise ValueError(f"Need >= 2 runs of the same cells in each set, got {a.shape} and "
+                         f"{b.shape}.")
+    cov = np.cov(a, rowvar=False) / len(a) + np.cov(b, rowvar=False) / len(b)
+    rng = np.random.default_rng(seed)
+    return rng.multivariate_normal(np.zeros(a.shape[1]), np.atleast_2d(cov), draws,
+                                   method="eigh").min(1)
+
+
 def prediction_interval(values: np.ndarray) -> Interval:
     """Mean over runs with the 95 % Student t prediction interval of one more run of the same
     kind: mean ± t sd sqrt(1 + 1/n) (where a new scene seed, training or machine lands, unlike

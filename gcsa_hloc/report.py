@@ -65,6 +65,8 @@ def with_interval(value: float | None, interval: Sequence[float] | None = None,
     if value is None:
         return "-"
     text = f"{value:+.1f}" if sign else f"{value:.1f}"
+    if float(text) == 0:  # a value that rounds to zero shows no sign of its rounding error
+        text = "+0.0" if sign else "0.0"
     return text if interval is None else f"{text} ±{(interval[1] - interval[0]) / 2:.1f}"
 
 

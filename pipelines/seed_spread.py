@@ -41,7 +41,8 @@ from gcsa_hloc import logger, report
 from gcsa_hloc.errors import (FormatError, UserError, command, existing_file, finite_float,
                               output_file, positive)
 from gcsa_hloc.evaluate import POSE_THRESHOLDS
-from gcsa_hloc.intervals import difference_interval, prediction_interval, seed_interval
+from gcsa_hloc.intervals import (difference_interval, lowest_difference_if_equal,
+                                 prediction_interval, seed_interval)
 from pipelines import lamar_localize
 
 # cell label -> (top-k, threshold name) of the results' localization entries
@@ -117,12 +118,15 @@ def check_baseline(paths: Sequence[Path], baseline: Sequence[Path]) -> None:
         read_results(Path(path))
 
 
-def add_baseline(table: dict, paths: Sequence[Path], baseline: Sequence[Path]) -> None:
+def add_baseline(table: dict, paths: Sequence[Path], baseline: Sequence[Path]) -> np.ndarray:
     """Add to each cell of `table` (the spread of `paths`) that the runs of `baseline` share
     the baseline's mean and `difference`: mean - baseline mean with Welch's 95 % t interval
-    (`difference_ci95`), the two sets of runs independent (their own seeds)."""
+    (`difference_ci95`), the two sets of runs independent (their own seeds). Returns draws of
+    the lowest difference over the re-rankers' cells (not those to `none`) were both confs
+    equally good (`intervals.lowest_difference_if_equal`)."""
     check_baseline(paths, baseline)
     runs, base = ([cell_values(read_results(Path(p))) for p in ps] for ps in (paths, baseline))
+    compared = []
     for name, devices in table.items():
         for device, cells in devices.items():
             for cell, stats in cells.items():
@@ -132,6 +136,11 @@ def add_baseline(table: dict, paths: Sequence[Path], baseline: Sequence[Path]) -
                                                [run[key] for run in base])
                     stats.update(baseline_mean=float(np.mean([run[key] for run in base])),
                                  difference=diff.value, difference_ci95=diff.bounds)
+                    compared += [] if name.endswith(MINUS_NONE) else [key]
+    if not compared:
+        raise UserError(f"--baseline: its runs share no cell with {[str(p) for p in paths]}.")
+    return lowest_difference_if_equal([[run[k] for k in compared] for run in runs],
+                                      [[run[k] for k in compared] for run in base])
 
 
 def below_baseline(table: dict, margin: float) -> tuple[int, list[tuple[str, str, str, dict]]]:
@@ -148,9 +157,11 @@ def below_baseline(table: dict, margin: float) -> tuple[int, list[tuple[str, str
     return compared, below
 
 
-def format_baseline(table: dict, baseline: Sequence[Path], margin: float) -> str:
-    """The table of each cell's mean minus the baseline's ±Welch t, then the cells more than
-    `margin` below the baseline's mean."""
+def format_baseline(table: dict, baseline: Sequence[Path], margin: float, lowest: np.ndarray
+                    ) -> str:
+    """The table of each cell's mean minus the baseline's ±Welch t, the cells more than
+    `margin` below the baseline's mean, and how often an equally good conf would pass that
+    (`lowest`: draws of its lowest difference, `add_baseline`)."""
     compared, below = below_baseline(table, margin)
     lines = [f"Mean minus the mean of the baseline's {len(baseline)} runs "
              f"({', '.join(map(str, baseline))}) ±t: half Welch's 95 % t interval:",
@@ -161,6 +172,10 @@ def format_baseline(table: dict, baseline: Sequence[Path], margin: float) -> str
              f"- {margin:g}" + (", below it:" if below else ".")]
     lines += [f"  {name:<13} {device:<10} {cell:<14} {stats['mean']:6.1f} against "
               f"{stats['baseline_mean']:.1f}" for name, device, cell, stats in below]
+    lines.append(f"An equally good conf (the same means; these runs' spreads and correlations, "
+                 f"normal) has every cell at least the baseline's mean - {margin:g} with "
+                 f"probability {np.mean(lowest >= -margin):.2f}, and at least its mean - "
+                 f"{np.quantile(-lowest, 0.95):.1f} with probability 0.95.")
     return "\n".join(lines)
 
 
@@ -248,8 +263,7 @@ def main(paths: Sequence[Path], output: Path | None = None, compare: Sequence[Pa
     picture = check_output(output, [*paths, *compare, *baseline])
     others = [cell_values(read_results(Path(p))) for p in compare]
     table = spread([Path(p) for p in paths])
-    if baseline:
-        add_baseline(table, paths, baseline)
+    lowest = add_baseline(table, paths, baseline) if baseline else None
     print(f"Mean ±t [min, max] over {len(paths)} runs ({', '.join(map(str, paths))}); ±t: half "
           "the 95 % t interval of the mean:")
     print(format_spread(table))
@@ -258,8 +272,8 @@ def main(paths: Sequence[Path], output: Path | None = None, compare: Sequence[Pa
     print(format_prediction(table))
     for path, values in zip(compare, others):
         print(format_comparison(path, *outside_prediction(table, values)))
-    if baseline:
-        print(format_baseline(table, baseline, margin))
+    if lowest is not None:
+        print(format_baseline(table, baseline, margin, lowest))
     if output is not None:
         report.write_json(output, table)
         report.plot_spread(picture, table, [*CELLS, *RETRIEVAL_CELLS])

@@ -2,9 +2,10 @@
 import numpy as np
 import pytest
 
-from gcsa_hloc.intervals import (DRAWS, bootstrap_means, difference_interval, mean_interval,
-                                 paired_differences, paired_interval, prediction_interval,
-                                 resample_counts, seed_interval, unit_codes)
+from gcsa_hloc.intervals import (DRAWS, bootstrap_means, difference_interval,
+                                 lowest_difference_if_equal, mean_interval, paired_differences,
+                                 paired_interval, prediction_interval, resample_counts,
+                                 seed_interval, unit_codes)
 
 
 def width(interval) -> float:
@@ -158,3 +159,20 @@ def test_difference_interval_is_welchs():
     assert difference_interval([2.0, 2.0], [1.0, 1.0]).bounds == [1.0, 1.0]
     one = difference_interval([7.0], [1.0, 2.0])
     assert one.value == 5.5 and np.isnan(one.low) and np.isnan(one.high)
+
+
+def test_lowest_difference_if_equal_keeps_the_cells_correlation():
+    """The lowest of several cells' mean differences of two equally good confs: one cell's is
+    normal (5 % of draws below -1.645 sd); two uncorrelated cells' lowest falls further
+    (-1.955 sd: both must stay above), two identical cells' no further than one's."""
+    x, y = np.array([1.0, -1.0, 1.0, -1.0, 0.0]), np.array([1.0, 1.0, -1.0, -1.0, 0.0])
+    sd = np.sqrt(2 * x.var(ddof=1) / 5)  # of the difference of two 5-run means, x.var == y.var
+    one = lowest_difference_if_equal(x[:, None], x[:, None])
+    assert np.quantile(-one, 0.95) == pytest.approx(1.645 * sd, rel=0.03)
+    same = lowest_difference_if_equal(np.c_[x, x], np.c_[x, x])
+    assert np.quantile(-same, 0.95) == pytest.approx(1.645 * sd, rel=0.03)
+    apart = lowest_difference_if_equal(np.c_[x, y], np.c_[x, y])  # sample correlation 0
+    assert np.quantile(-apart, 0.95) == pytest.approx(1.955 * sd, rel=0.03)
+    assert (lowest_difference_if_equal(np.ones((3, 2)), np.zeros((4, 2))) == 0).all()
+    with pytest.raises(ValueError, match=">= 2 runs"):
+        lowest_difference_if_equal(np.ones((1, 2)), np.ones((3, 2)))

@@ -4,7 +4,8 @@ import numpy as np
 
 from gcsa_hloc.evaluate import METRIC_NAMES, POSE_THRESHOLDS
 from gcsa_hloc.report import (format_header, format_row, localization_table, plot_recall_curves,
-                              plot_retrieval, read_json, retrieval_table, write_json)
+                              plot_retrieval, read_json, retrieval_table, with_interval,
+                              write_json)
 from pipelines.hloc_example import COLUMNS
 from pipelines.seed_spread import CELLS, format_spread
 
@@ -141,3 +142,9 @@ def test_json_round_trip_and_plots(tmp_path):
     plot_recall_curves(tmp_path / "curves.png", errors)
     for name in ("bars.png", "curves.png"):
         assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_value_that_rounds_to_zero_has_no_sign_of_its_rounding_error():
+    assert with_interval(-1e-15, [-7.7, 7.7], True) == "+0.0 ±7.7"
+    assert with_interval(-0.04) == "0.0" and with_interval(-0.06) == "-0.1"
+    assert with_interval(-0.06, None, True) == "-0.1" and with_interval(0.0, None, True) == "+0.0"

@@ -141,6 +141,9 @@ def test_a_baseline_gives_each_cell_its_difference_with_welchs_interval(tmp_path
     assert below[0].startswith("14 of 16 cells") and below[0].endswith("below it:")
     assert [line.split()[:3] for line in below[1:3]] == [["gcsa", "phone", "top1"]] * 2
     assert "70.0 against 73.0" in below[1]
+    chance = below[3]  # how often an equally good conf would pass, from these runs' spreads
+    assert chance.startswith("An equally good conf") and "probability 0.95." in chance
+    assert 0 <= float(chance.split("with probability ")[1].split(",")[0]) <= 1
     on_disk = json.loads((tmp_path / "spread.json").read_text())
     assert on_disk["gcsa"]["phone"]["mAP@10"]["difference"] == pytest.approx(62.0 - 59.0)
     seed_spread.cli([*map(str, new), "--baseline", *map(str, old), "--margin", "4"])
