@@ -6,7 +6,7 @@
 #
 # docs/results/reproduce.log is the log behind the README's figures. Steps already in the
 # outputs folder ($OUTPUTS, default outputs/) are reused; from an empty one this takes 60 to
-# 110 minutes on 2 CPU cores (each scene seed's features and LightGlue matching dominate).
+# 120 minutes on 2 CPU cores (each scene seed's features and LightGlue matching dominate).
 set -euo pipefail
 # 2 torch threads and AVX2 kernels, as on the machine behind the log: the same log on any
 # x86-64 processor with AVX2 or AVX-512 (docs/reproducing.md)
