@@ -24,9 +24,11 @@ paired by run); then the 95 % prediction interval of each cell, where one more r
 kind (another seed, or the same command on another machine) is expected to land, and with
 `--compare RUN.json ...` the cells of other runs outside it. With `--baseline RESULTS.json ...`
 (the runs of another conf, e.g. the training before a change, over its own seeds) it also prints
-each cell's mean minus the baseline's mean with Welch's 95 % t interval, and the cells more than
-`--margin` points below the baseline's mean. `--output` writes the table as JSON (with `--seeds`
-by default into `--outputs`) and beside it a PNG of every cell's mean and intervals.
+each cell's mean minus the baseline's mean with Welch's 95 % t interval, the cells more than
+`--margin` points below the baseline's mean, and how often an equally good conf would have none
+(with 5 runs a side a few points of shortfall are chance). `--output` writes the table as JSON
+(with `--seeds` by default into `--outputs`) and beside it a PNG of every cell's mean and
+intervals.
 """
 from __future__ import annotations
 

@@ -197,13 +197,13 @@ import os, signal, sys
 from gcsa_hloc import distributed, matching
 from gcsa_hloc.io import H5Appender
 distributed.H5Appender = lambda *a, **k: H5Appender(*a, **{**k, "batch_size": 8})  # flush often
-calls, mnn = [0], matching.mutual_nn
-def dying(*args, **kwargs):
-    calls[0] += 1
-    if calls[0] > int(sys.argv[4]):
+flush, written = H5Appender.flush, [0]
+def dying_flush(self):  # killed right after its N-th batch is written (a kill mid-batch can
+    written[0] += bool(self.buffer)  # leave a damaged file: test_damaged_matches_...)
+    flush(self)
+    if written[0] >= int(sys.argv[4]):
         os.kill(os.getpid(), signal.SIGKILL)
-    return mnn(*args, **kwargs)
-matching.mutual_nn = dying
+H5Appender.flush = dying_flush
 matching.main({"output": "m", "model": {**matching.confs["mnn"]["model"], "batch_size": 4}},
               sys.argv[1], sys.argv[2], matches=sys.argv[3])
 """
@@ -223,12 +223,10 @@ def test_killed_matching_resumes_without_recomputing_finished_pairs(tmp_path, mo
     conf = {"output": "m", "model": {**matching.confs["mnn"]["model"], "batch_size": 4}}
     matches = tmp_path / "m.h5"
     proc = subprocess.run([sys.executable, "-c", KILL_AFTER, str(tmp_path / "pairs.txt"), str(feats),
-                           str(matches), "10"])
-    assert proc.returncode != 0  # killed after 10 batches of 4 pairs, 40 matched
+                           str(matches), "3"])
+    assert proc.returncode != 0  # killed after its third batch of 8 writes
     done = len(matching.list_h5_names(matches))
-    # the finished batches of 8 writes are kept; on 2 threads up to 4 batches of 4 pairs are
-    # matched ahead of the writes (`spread_items`), so at least 7 of the 10 were handed over
-    assert 24 <= done <= 40 and done % 8 == 0
+    assert done == 24
     computed = []
     mnn = matching.mutual_nn
     monkeypatch.setattr(matching, "mutual_nn", lambda d0, *a: computed.append(len(d0)) or mnn(d0, *a))
@@ -236,6 +234,39 @@ def test_killed_matching_resumes_without_recomputing_finished_pairs(tmp_path, mo
     assert sum(computed) == len(pairs) - done  # nothing finished is matched again
     monkeypatch.undo()
     fresh = matching.main(conf, tmp_path / "pairs.txt", feats, matches=tmp_path / "fresh.h5")
+    for a, b in pairs:
+        for x, y in zip(read_matches(matches, a, b), read_matches(fresh, a, b)):
+            np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("damage", ["garbled", "truncated"])
+def test_damaged_matches_are_set_aside_and_matched_again(tmp_path, damage, caplog):
+    """A matches file that a kill cut short in the middle of a batch (garbled metadata: HDF5
+    cannot list it; truncated: it does not open) is moved to <name>.damaged with a warning,
+    and the rerun matches every pair, as a fresh run does."""
+    import logging
+
+    rng = np.random.default_rng(3)
+    names = [f"db/{i:02d}.jpg" for i in range(8)]
+    feats = write_features(tmp_path / "feats.h5", {
+        n: {"keypoints": rng.uniform(0, [319, 239], (30, 2)), "descriptors": rng.normal(size=(30, 16))}
+        for n in names})
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1:]]
+    write_pairs(tmp_path / "pairs.txt", pairs)
+    conf = {"output": "m", "model": matching.confs["mnn"]["model"]}
+    fresh = matching.main(conf, tmp_path / "pairs.txt", feats, matches=tmp_path / "fresh.h5")
+    matches = tmp_path / "m.h5"
+    data = bytearray(fresh.read_bytes())
+    if damage == "garbled":
+        data[1000:1400] = b"\xff" * 400  # the root group's heap, after the superblock
+    else:
+        data = data[:len(data) // 2]
+    matches.write_bytes(bytes(data))
+    with caplog.at_level(logging.WARNING, logger="gcsa_hloc"):
+        matching.main(conf, tmp_path / "pairs.txt", feats, matches=matches)
+    assert f"{matches} cannot be read" in caplog.text and "written again" in caplog.text
+    assert (tmp_path / "m.h5.damaged").read_bytes() == bytes(data)  # kept as it was
+    assert sorted(matching.list_h5_names(matches)) == sorted(matching.list_h5_names(fresh))
     for a, b in pairs:
         for x, y in zip(read_matches(matches, a, b), read_matches(fresh, a, b)):
             np.testing.assert_array_equal(x, y)

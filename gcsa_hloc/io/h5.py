@@ -10,6 +10,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import io
+import os
 import time
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
@@ -17,8 +18,11 @@ from typing import Callable, Iterator, Sequence
 import h5py
 import numpy as np
 
+from .. import logger
 from ..errors import FormatError, UnknownNameError, UserError, existing_file, output_file
 from .files import atomic_path, ensure_space, locked
+
+HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"  # the first bytes of an HDF5 file without a user block
 
 
 @contextlib.contextmanager
@@ -103,7 +107,9 @@ class H5Appender:
 
     Resumable and safe for concurrent writers: items are buffered and written in batches, each
     under an exclusive `locked` with the file opened and closed around it, so a kill between
-    batches leaves a readable file holding every finished batch. New files are created in
+    batches leaves a readable file holding every finished batch. A kill in the middle of a batch
+    can leave an HDF5 file that no longer opens or lists: the next appender moves it to
+    `<name>.damaged` with a warning and writes every item again. New files are created in
     HDF5's default format, whose superblock keeps no open-for-write flag (libver "latest"
     leaves a killed file unreadable). An item is complete once all its `required` datasets
     exist: `done` holds the complete items found at the start (one pass over the names);
@@ -121,12 +127,29 @@ class H5Appender:
         self._last_flush = time.monotonic()
 
     def __enter__(self) -> H5Appender:
-        if self.path.exists() and not self.overwrite:
-            with opened_h5(self.path) as fd:
-                self.done = {n for n, keys in h5_items(fd).items() if self.required <= keys}
-        elif self.path.exists():
-            check_h5_output(None, self.path)
+        if self.path.exists():
+            check_h5_output(None, self.path)  # a folder or a file of another format refused
+            complete = self._complete_items()  # a damaged file moved aside
+            self.done = set() if self.overwrite else complete
         return self
+
+    def _complete_items(self) -> set[str]:
+        """The complete items of the existing HDF5 file, read under the exclusive lock (no
+        writer meanwhile); a damaged file is moved aside (`H5Appender`)."""
+        with locked(self.path):
+            try:
+                with h5py.File(str(self.path), "r", libver="latest") as fd:
+                    return {n for n, keys in h5_items(fd).items() if self.required <= keys}
+            except FileNotFoundError:  # moved aside by a concurrent writer
+                return set()
+            except (OSError, RuntimeError) as err:
+                reason = str(err).splitlines()[0]
+                damaged = self.path.with_name(self.path.name + ".damaged")
+                os.replace(self.path, damaged)
+        logger.warning("%s cannot be read (%s), as a run killed in the middle of writing it "
+                       "leaves it: moved to %s, and its items are written again.", self.path,
+                       reason, damaged)
+        return set()
 
     def __exit__(self, exc_type, *args) -> None:
         self.flush()  # keep what was computed, also when interrupted
@@ -220,8 +243,9 @@ def _new_dataset(group: h5py.h5g.GroupID, key: str, value) -> h5py.h5d.DatasetID
 def check_h5_output(flag: str | None, path: Path | str | None,
                     inputs: Sequence[Path | str | None] = ()) -> None:
     """Refuse an h5 output path (appended to in place) that `errors.output_file` refuses, or
-    that exists but is not a readable HDF5 file (a text file, a truncated file); the message
-    names `flag` if given."""
+    that exists but is not an HDF5 file (a text file); the message names `flag` if given. An
+    HDF5 file that does not open (a run killed while writing it) passes: `H5Appender` moves
+    it aside."""
     if path is None:
         return
     prefix = f"{flag}: " if flag else ""
@@ -231,5 +255,8 @@ def check_h5_output(flag: str | None, path: Path | str | None,
             with opened_h5(path):
                 pass
         except UserError as err:
+            with open(path, "rb") as head:
+                if head.read(len(HDF5_SIGNATURE)) == HDF5_SIGNATURE:
+                    return
             raise type(err)(f"{prefix}{str(err).rstrip('.')}; remove it or give another "
                             "output path.") from None
