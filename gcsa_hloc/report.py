@@ -58,15 +58,20 @@ def pose_label(deg: float, m: float) -> str:
     return f"{deg:g}°/" + (f"{100 * m:g}cm" if m < 1 else f"{m:g}m")
 
 
+def format_number(value: float, sign: bool = False) -> str:
+    """`value` with one decimal (signed with `sign`); one that rounds to zero shows no sign of
+    its rounding error."""
+    text = f"{value:+.1f}" if sign else f"{value:.1f}"
+    return ("+0.0" if sign else "0.0") if float(text) == 0 else text
+
+
 def with_interval(value: float | None, interval: Sequence[float] | None = None,
                   sign: bool = False) -> str:
     """A number and its interval compactly, as the value ± half the interval's width (e.g.
     `70.8 ±9.1`); the plain value without an interval, `-` without a value."""
     if value is None:
         return "-"
-    text = f"{value:+.1f}" if sign else f"{value:.1f}"
-    if float(text) == 0:  # a value that rounds to zero shows no sign of its rounding error
-        text = "+0.0" if sign else "0.0"
+    text = format_number(value, sign)
     return text if interval is None else f"{text} ±{(interval[1] - interval[0]) / 2:.1f}"
 
 

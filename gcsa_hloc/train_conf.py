@@ -56,14 +56,6 @@ CONFS: dict[str, dict[str, Any]] = {
         # of the same quality (docs/training-stability.md)
         "average_epochs": 3, "ensemble": 4,
     },
-    # the cpu conf as it was before the ensemble: one model, the epoch of best validation
-    # mAP@10 of 12; the baseline that the ensemble's accuracy is measured against
-    "cpu_single": {
-        **default_conf, "proj_dim": None, "K1": 64, "epochs1": 6,
-        "K": 63, "L": 63, "output_dim": 128, "num_heads": 4,
-        "input_dropout": 0.2, "attn_dropout": 0.2, "radio_dropout": 0.3, "weight_decay": 0.05,
-        "query_radio_dropout": 0.15, "epochs": 12, "lr": 1e-3, "amp": False,
-    },
     # maps of under ~100 images (the tiny preset: 27 training queries) on the CPU: the cpu conf
     # with small batches and enough epochs to converge, still seconds
     "small": {
@@ -80,6 +72,10 @@ CONFS: dict[str, dict[str, Any]] = {
         "query_radio_dropout": 0.15, "epochs": 3, "lr": 1e-3, "amp": False,
     },
 }
+
+# the cpu conf as it was before the ensemble: one model, the epoch of best validation mAP@10 of
+# 12; the baseline that the ensemble's accuracy is measured against
+CONFS["cpu_single"] = {**CONFS["cpu"], "epochs": 12, "average_epochs": 0, "ensemble": 1}
 
 COUNTS = ("K1", "K", "L", "output_dim", "num_heads", "epochs", "epochs1", "batch_size", "ensemble",
           "val_batch_size", "num_bins", "lr", "lr_decay")

@@ -35,7 +35,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
@@ -107,8 +107,8 @@ def spread(paths: Sequence[Path]) -> dict[str, dict[str, dict[str, dict]]]:
 
 
 def check_baseline(paths: Sequence[Path], baseline: Sequence[Path]) -> None:
-    """Refuse a `--baseline` of fewer than two runs, one that is a run of the spread itself, or
-    a file that is not a results.json (before any run)."""
+    """Refuse a `--baseline` of fewer than two runs, or one that is a run of the spread itself
+    (its files are read where they are used)."""
     if not baseline:
         return
     if len(baseline) < 2:
@@ -116,8 +116,16 @@ def check_baseline(paths: Sequence[Path], baseline: Sequence[Path]) -> None:
     shared = sorted(set(map(Path, paths)) & set(map(Path, baseline)))
     if shared:
         raise UserError(f"--baseline: {shared[0]} is also one of the runs of the spread.")
-    for path in baseline:
-        read_results(Path(path))
+
+
+def baseline_cells(table: dict) -> Iterator[tuple[str, str, str, dict]]:
+    """(re-ranker, device, cell, statistics) of every cell with a baseline (`add_baseline`),
+    the re-rankers' own cells only, not their differences to `none`."""
+    for name, devices in table.items():
+        for device, cells in devices.items():
+            for cell, stats in cells.items():
+                if "difference" in stats and not name.endswith(MINUS_NONE):
+                    yield name, device, cell, stats
 
 
 def add_baseline(table: dict, paths: Sequence[Path], baseline: Sequence[Path]) -> np.ndarray:
@@ -128,7 +136,6 @@ def add_baseline(table: dict, paths: Sequence[Path], baseline: Sequence[Path]) -
     equally good (`intervals.lowest_difference_if_equal`)."""
     check_baseline(paths, baseline)
     runs, base = ([cell_values(read_results(Path(p))) for p in ps] for ps in (paths, baseline))
-    compared = []
     for name, devices in table.items():
         for device, cells in devices.items():
             for cell, stats in cells.items():
@@ -138,7 +145,7 @@ def add_baseline(table: dict, paths: Sequence[Path], baseline: Sequence[Path]) -
                                                [run[key] for run in base])
                     stats.update(baseline_mean=float(np.mean([run[key] for run in base])),
                                  difference=diff.value, difference_ci95=diff.bounds)
-                    compared += [] if name.endswith(MINUS_NONE) else [key]
+    compared = [(name, device, cell) for name, device, cell, _ in baseline_cells(table)]
     if not compared:
         raise UserError(f"--baseline: its runs share no cell with {[str(p) for p in paths]}.")
     return lowest_difference_if_equal([[run[k] for k in compared] for run in runs],
@@ -148,15 +155,8 @@ def add_baseline(table: dict, paths: Sequence[Path], baseline: Sequence[Path]) -
 def below_baseline(table: dict, margin: float) -> tuple[int, list[tuple[str, str, str, dict]]]:
     """How many cells of the re-rankers (not their differences to `none`) have a baseline, and
     those whose mean is more than `margin` points below the baseline's mean."""
-    compared, below = 0, []
-    for name, devices in table.items():
-        for device, cells in devices.items():
-            for cell, stats in cells.items():
-                if "difference" in stats and not name.endswith(MINUS_NONE):
-                    compared += 1
-                    if stats["difference"] < -margin:
-                        below.append((name, device, cell, stats))
-    return compared, below
+    cells = list(baseline_cells(table))
+    return len(cells), [c for c in cells if c[3]["difference"] < -margin]
 
 
 def format_baseline(table: dict, baseline: Sequence[Path], margin: float, lowest: np.ndarray
@@ -207,8 +207,7 @@ def _cell_table(table: dict, cell_text: Callable[[dict, bool], str]) -> str:
 
 def prediction_cell(bounds: Sequence[float], sign: bool = False) -> str:
     """`[low, high]` of a prediction interval, signed for differences."""
-    text = "{:+.1f}" if sign else "{:.1f}"
-    return f"[{text.format(bounds[0])}, {text.format(bounds[1])}]"
+    return f"[{report.format_number(bounds[0], sign)}, {report.format_number(bounds[1], sign)}]"
 
 
 def spread_cell(stats: dict, sign: bool = False) -> str:
@@ -330,9 +329,9 @@ def run_seeds(seeds: Sequence[int], main_argv: Sequence[str], output: Path | Non
         output = args.outputs / "results" / f"spread-{scene}-{flag[2:]}s{seeds_text}.json"
     paths = [seed_json(args, s, flag) for s in seeds]
     check_output(output, [args.scene_dir, *paths, *compare, *baseline])
-    for path in compare:
-        read_results(Path(path))  # before the first run
     check_baseline(paths, baseline)
+    for path in [*compare, *baseline]:
+        read_results(Path(path))  # before the first run
     for seed, path in zip(seeds, paths):
         logger.info("Main job with %s %d into %s.", flag, seed, path)
         lamar_localize.main([*main_argv, flag, str(seed), "--json", str(path)])
