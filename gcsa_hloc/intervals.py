@@ -12,7 +12,7 @@ resample, the resampled means are (W @ per-unit sums) / (W @ per-unit item count
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import Any, Mapping, NamedTuple
+from typing import Any, Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -127,15 +127,24 @@ def t975(dof: float) -> float:
 def difference_interval(a: np.ndarray, b: np.ndarray) -> Interval:
     """mean(a) - mean(b) of two independent sets of runs (e.g. two training confs over their
     own seeds) with Welch's 95 % t interval; NaN bounds with fewer than two runs in either."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    value = float(a.mean() - b.mean()) if len(a) and len(b) else float("nan")
-    if len(a) < 2 or len(b) < 2:
+    return mean_difference_interval([(a, b)])
+
+
+def mean_difference_interval(groups: Sequence[tuple[np.ndarray, np.ndarray]]) -> Interval:
+    """The mean over groups (e.g. scenes) of mean(a) - mean(b), every set of runs independent
+    of the others, with Welch's 95 % t interval (Welch-Satterthwaite degrees of freedom over
+    all the sets); NaN bounds where a set has fewer than two runs."""
+    sets = [np.asarray(x, np.float64) for pair in groups for x in pair]
+    if not sets or any(len(x) == 0 for x in sets):
+        return NAN
+    value = float(np.mean([a.mean() - b.mean() for a, b in zip(sets[::2], sets[1::2])]))
+    if any(len(x) < 2 for x in sets):
         return Interval(value, float("nan"), float("nan"))
-    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
-    if va + vb == 0:
+    parts = np.array([x.var(ddof=1) / len(x) for x in sets]) / len(groups) ** 2
+    if parts.sum() == 0:
         return Interval(value, value, value)
-    dof = (va + vb) ** 2 / (va ** 2 / (len(a) - 1) + vb ** 2 / (len(b) - 1))  # Welch-Satterthwaite
-    half = t975(dof) * float(np.sqrt(va + vb))
+    dof = parts.sum() ** 2 / sum(v ** 2 / (len(x) - 1) for v, x in zip(parts, sets))
+    half = t975(dof) * float(np.sqrt(parts.sum()))
     return Interval(value, value - half, value + half)
 
 
@@ -146,14 +155,20 @@ def lowest_difference_if_equal(a: np.ndarray, b: np.ndarray, draws: int = 20_000
     correlation is kept. Says how far below the other conf the worst of many cells falls by
     chance alone (with 5 runs a few points), i.e. what a test "every cell at least the other's
     mean - margin" can tell apart."""
-    a, b = np.atleast_2d(np.asarray(a, np.float64)), np.atleast_2d(np.asarray(b, np.float64))
-    if len(a) < 2 or len(b) < 2 or a.shape[1] != b.shape[1]:
-        raise ValueError(f"Need >= 2 runs of the same cells in each set, got {a.shape} and "
-                         f"{b.shape}.")
-    cov = np.cov(a, rowvar=False) / len(a) + np.cov(b, rowvar=False) / len(b)
+    return lowest_mean_difference_if_equal([(a, b)], draws, seed)
+
+
+def lowest_mean_difference_if_equal(groups: Sequence[tuple[np.ndarray, np.ndarray]],
+                                    draws: int = 20_000, seed: int = 0) -> np.ndarray:
+    """`lowest_difference_if_equal` of the mean over groups (e.g. scenes) of mean(a) - mean(b),
+    each set of runs (runs, cells) of the same cells."""
+    sets = [np.atleast_2d(np.asarray(x, np.float64)) for pair in groups for x in pair]
+    if not sets or any(len(x) < 2 for x in sets) or len({x.shape[1] for x in sets}) > 1:
+        raise ValueError(f"Need >= 2 runs of the same cells in each set, got "
+                         f"{[x.shape for x in sets]}.")
+    cov = sum(np.atleast_2d(np.cov(x, rowvar=False)) / len(x) for x in sets) / len(groups) ** 2
     rng = np.random.default_rng(seed)
-    return rng.multivariate_normal(np.zeros(a.shape[1]), np.atleast_2d(cov), draws,
-                                   method="eigh").min(1)
+    return rng.multivariate_normal(np.zeros(len(cov)), cov, draws, method="eigh").min(1)
 
 
 def prediction_interval(values: np.ndarray) -> Interval:

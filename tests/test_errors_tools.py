@@ -17,7 +17,7 @@ from gcsa_hloc.model import read_checkpoint
 SYNTH, TRAIN, VIZ = "gcsa_hloc.synthetic", "gcsa_hloc.train", "gcsa_hloc.visualization"
 COMPARE, SFM, HLOC = "pipelines.compare_rerankers", "pipelines.train_from_sfm", \
     "pipelines.hloc_example"
-SPREAD = "pipelines.seed_spread"
+SPREAD, CONF_DIFF = "pipelines.seed_spread", "pipelines.conf_difference"
 
 
 def fit(g):
@@ -257,6 +257,19 @@ CASES = [
          lambda g, t: [g.results_json, g.results_json, "--baseline", g.results_json,
                        g.results_json, "--margin", "-1"],
          lambda g, t: ["--margin", ">= 0"]),
+    # a conf's runs against a baseline's on several scenes
+    Case("conf-difference-unpaired", CONF_DIFF,
+         lambda g, t: ["--runs", g.results_json, g.results_json, "--baseline", g.results_json,
+                       g.results_json, "--runs", g.results_json, g.results_json],
+         lambda g, t: ["one --baseline per --runs"]),
+    Case("conf-difference-garbage", CONF_DIFF,
+         lambda g, t: ["--runs", *[bad_file(t, "garbage", g.results_json)] * 2, "--baseline",
+                       g.results_json, g.results_json],
+         lambda g, t: [t / "bad-garbage.json"]),
+    Case("conf-difference-output-is-an-input", CONF_DIFF,
+         lambda g, t: ["--runs", g.results_json, g.results_json, "--baseline", g.results_json,
+                       g.results_json, "--output", g.results_json],
+         lambda g, t: ["--output", g.results_json], watch=lambda g, t: [t, g.results_json.parent]),
     Case("spread-seeds-output-inside-an-input", SPREAD,
          lambda g, t: ["--seeds", "0", "1", "--output", scene_copy(g, t) / "spread.json", "--",
                        "--scene_dir", t / "scene", "--outputs", t / "out", "--reranker", "none",

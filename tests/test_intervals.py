@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from gcsa_hloc.intervals import (DRAWS, bootstrap_means, difference_interval,
-                                 lowest_difference_if_equal, mean_interval, paired_differences,
+                                 lowest_difference_if_equal, lowest_mean_difference_if_equal,
+                                 mean_difference_interval, mean_interval, paired_differences,
                                  paired_interval, prediction_interval, resample_counts,
                                  seed_interval, unit_codes)
 
@@ -176,3 +177,38 @@ def test_lowest_difference_if_equal_keeps_the_cells_correlation():
     assert (lowest_difference_if_equal(np.ones((3, 2)), np.zeros((4, 2))) == 0).all()
     with pytest.raises(ValueError, match=">= 2 runs"):
         lowest_difference_if_equal(np.ones((1, 2)), np.ones((3, 2)))
+
+
+def test_mean_difference_over_groups_pools_their_welch_variances():
+    """The mean over groups (scenes) of mean(a) - mean(b): the variance of the mean of G
+    differences is the sum of every set's s^2/n over G^2, its degrees of freedom
+    Welch-Satterthwaite's over all the sets; one group is `difference_interval`; over many
+    trials of equal means the interval holds 0 95 % of the time."""
+    a1, b1 = [1.0, 2.0, 3.0, 4.0, 5.0], [2.0, 4.0, 6.0, 8.0, 10.0]
+    a2, b2 = [3.0, 3.0, 5.0, 5.0, 4.0], [1.0, 2.0, 3.0, 2.0, 2.0]
+    iv = mean_difference_interval([(a1, b1), (a2, b2)])
+    parts = np.array([2.5, 10.0, 1.0, 0.5]) / 5 / 4
+    dof = parts.sum() ** 2 / (parts ** 2 / 4).sum()  # 7.6: t of 7 degrees of freedom
+    assert 7 < dof < 8
+    assert iv.value == pytest.approx((-3.0 + 2.0) / 2)
+    assert width(iv) == pytest.approx(2 * 2.365 * np.sqrt(parts.sum()))
+    assert mean_difference_interval([(a1, b1)]) == difference_interval(a1, b1)
+    rng = np.random.default_rng(2)
+    sets = [rng.normal(m, s, size=(3000, 5)) for m, s in ((5, 1), (5, 4), (60, 2), (60, 0.5))]
+    held = [(lambda iv: iv.low <= 0 <= iv.high)(mean_difference_interval([(p, q), (r, u)]))
+            for p, q, r, u in zip(*sets)]
+    assert 0.935 < np.mean(held) < 0.975
+    assert np.isnan(mean_difference_interval([(a1, b1), ([1.0], b2)]).low)
+
+
+def test_lowest_mean_difference_over_groups_shrinks_with_their_number():
+    """Over two groups of the same spreads the mean difference's sd is 1/sqrt(2) of one
+    group's, and so is the margin an equally good conf meets 95 % of the time."""
+    x = np.array([1.0, -1.0, 1.0, -1.0, 0.0])
+    one = lowest_difference_if_equal(x[:, None], x[:, None])
+    two = lowest_mean_difference_if_equal([(x[:, None], x[:, None])] * 2)
+    assert np.quantile(-two, 0.95) == pytest.approx(np.quantile(-one, 0.95) / np.sqrt(2),
+                                                    rel=0.03)
+    with pytest.raises(ValueError, match="same cells"):
+        lowest_mean_difference_if_equal([(np.ones((3, 2)), np.ones((3, 2))),
+                                         (np.ones((3, 1)), np.ones((3, 1)))])

@@ -38,6 +38,15 @@ scene=$OUT/scenes/synth-seed1-floors4
 [ -d "$scene/sessions" ] || run python -m gcsa_hloc.synthetic --output "$scene" \
     --preset default --seed 1 --floors 4
 spread_of_conf "$(basename "$scene")" cpu_single --scene_dir "$scene"
+#    Both scenes together: each cell's difference to the training before the ensemble, averaged
+#    over the two scenes (1/sqrt(2) of the chance in one scene's 5 runs a side).
+both=()
+for name in synthetic-default-seed0 "$(basename "$scene")"; do
+    both+=(--runs "$OUT/results/$name"/train-seed{0,1,2,3,4}/results.json
+           --baseline "$OUT/results/$name"/cpu_single-train{0,1,2,3,4}/results.json)
+done
+run python -m pipelines.conf_difference "${both[@]}" \
+    --output "$OUT/results/difference-cpu-cpu_single.json"
 
 # 4. Another processor's kernels: torch's portable CPU code instead of AVX2 changes local
 #    features and everything after them (own outputs folder: the cache cannot tell).
