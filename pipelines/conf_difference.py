@@ -40,15 +40,15 @@ def check_groups(runs: Sequence[Sequence[Path]], baselines: Sequence[Sequence[Pa
         raise UserError(f"Give one --baseline per --runs (one pair per scene), got {len(runs)} "
                         f"--runs and {len(baselines)} --baseline.")
     seen: set[Path] = set()
-    for flag, paths in [(f, p) for pair in zip(runs, baselines) for f, p in
-                        zip(("--runs", "--baseline"), pair)]:
-        if len(paths) < 2:
-            raise UserError(f"{flag}: give at least two results.json files (one per seed), got "
-                            f"{[str(p) for p in paths]}.")
-        twice = sorted(seen & set(map(Path, paths)))
-        if twice:
-            raise UserError(f"{flag}: {twice[0]} is also a run of another set.")
-        seen |= set(map(Path, paths))
+    for pair in zip(runs, baselines):
+        for flag, paths in zip(("--runs", "--baseline"), pair):
+            if len(paths) < 2:
+                raise UserError(f"{flag}: give at least two results.json files (one per seed), "
+                                f"got {[str(p) for p in paths]}.")
+            twice = sorted(seen & set(map(Path, paths)))
+            if twice:
+                raise UserError(f"{flag}: {twice[0]} is also a run of another set.")
+            seen |= set(map(Path, paths))
 
 
 def shared_cells(sets: Sequence[Sequence[dict[Key, float]]]) -> list[Key]:
