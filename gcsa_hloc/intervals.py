@@ -134,10 +134,11 @@ def mean_difference_interval(groups: Sequence[tuple[np.ndarray, np.ndarray]]) ->
     """The mean over groups (e.g. scenes) of mean(a) - mean(b), every set of runs independent
     of the others, with Welch's 95 % t interval (Welch-Satterthwaite degrees of freedom over
     all the sets); NaN bounds where a set has fewer than two runs."""
-    sets = [np.asarray(x, np.float64) for pair in groups for x in pair]
+    pairs = [(np.asarray(a, np.float64), np.asarray(b, np.float64)) for a, b in groups]
+    sets = [x for pair in pairs for x in pair]
     if not sets or any(len(x) == 0 for x in sets):
         return NAN
-    value = float(np.mean([a.mean() - b.mean() for a, b in zip(sets[::2], sets[1::2])]))
+    value = float(np.mean([a.mean() - b.mean() for a, b in pairs]))
     if any(len(x) < 2 for x in sets):
         return Interval(value, float("nan"), float("nan"))
     parts = np.array([x.var(ddof=1) / len(x) for x in sets]) / len(groups) ** 2

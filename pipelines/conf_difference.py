@@ -28,7 +28,8 @@ import numpy as np
 from gcsa_hloc import logger, report
 from gcsa_hloc.errors import UserError, command, finite_float, output_file, positive
 from gcsa_hloc.intervals import lowest_mean_difference_if_equal, mean_difference_interval
-from pipelines.seed_spread import CELLS, MINUS_NONE, RETRIEVAL_CELLS, cell_values, read_results
+from pipelines.seed_spread import (CELLS, MINUS_NONE, RETRIEVAL_CELLS, cell_values,
+                                   format_chance, pass_chance, read_results)
 
 Key = tuple[str, str, str]  # (re-ranker, device, cell)
 
@@ -80,14 +81,13 @@ def difference(runs: Sequence[Sequence[Path]], baselines: Sequence[Sequence[Path
         cells.setdefault(name, {}).setdefault(device, {})[cell] = {
             "per_scene": [float(a[:, i].mean() - b[:, i].mean()) for a, b in groups],
             "mean": iv.value, "ci95": iv.bounds}
-    lowest = lowest_mean_difference_if_equal(groups)
+    probability, margin95 = pass_chance(lowest_mean_difference_if_equal(groups), margin)
     below = [[name, device, cell] for name, device, cell in keys
              if cells[name][device][cell]["mean"] < -margin]
     return {"scenes": [{"runs": [str(p) for p in r], "baseline": [str(p) for p in b]}
                        for r, b in zip(runs, baselines)],
             "margin": margin, "cells": cells, "below": below,
-            "pass_probability_if_equal": float(np.mean(lowest >= -margin)),
-            "margin95_if_equal": float(np.quantile(-lowest, 0.95))}
+            "pass_probability_if_equal": probability, "margin95_if_equal": margin95}
 
 
 def format_difference(result: dict) -> str:
@@ -113,10 +113,8 @@ def format_difference(result: dict) -> str:
              f"least -{margin:g}" + (", below it: " + "; ".join(" ".join(c) for c in
                                                                result["below"])
                                     if result["below"] else "."),
-             f"An equally good conf (the same means; these runs' spreads and correlations, "
-             f"normal) has every cell at least -{margin:g} with probability "
-             f"{result['pass_probability_if_equal']:.2f}, and at least "
-             f"-{result['margin95_if_equal']:.1f} with probability 0.95."]
+             format_chance(result["pass_probability_if_equal"], result["margin95_if_equal"],
+                           margin, "-", "-")]
     return "\n".join(lines)
 
 

@@ -174,11 +174,24 @@ def format_baseline(table: dict, baseline: Sequence[Path], margin: float, lowest
              f"- {margin:g}" + (", below it:" if below else ".")]
     lines += [f"  {name:<13} {device:<10} {cell:<14} {stats['mean']:6.1f} against "
               f"{stats['baseline_mean']:.1f}" for name, device, cell, stats in below]
-    lines.append(f"An equally good conf (the same means; these runs' spreads and correlations, "
-                 f"normal) has every cell at least the baseline's mean - {margin:g} with "
-                 f"probability {np.mean(lowest >= -margin):.2f}, and at least its mean - "
-                 f"{np.quantile(-lowest, 0.95):.1f} with probability 0.95.")
+    lines.append(format_chance(*pass_chance(lowest, margin), margin))
     return "\n".join(lines)
+
+
+def pass_chance(lowest: np.ndarray, margin: float) -> tuple[float, float]:
+    """From draws of an equally good conf's lowest difference over the cells
+    (`intervals.lowest_difference_if_equal`): the probability that no cell is below -`margin`,
+    and the margin it meets with probability 0.95."""
+    return float(np.mean(lowest >= -margin)), float(np.quantile(-lowest, 0.95))
+
+
+def format_chance(probability: float, margin95: float, margin: float,
+                  bound: str = "the baseline's mean - ", again: str = "its mean - ") -> str:
+    """The line saying how often an equally good conf passes (`pass_chance`), the bound of a
+    cell written as `bound` + margin (`again` the second time)."""
+    return (f"An equally good conf (the same means; these runs' spreads and correlations, "
+            f"normal) has every cell at least {bound}{margin:g} with probability "
+            f"{probability:.2f}, and at least {again}{margin95:.1f} with probability 0.95.")
 
 
 def format_spread(table: dict) -> str:
